@@ -1,0 +1,115 @@
+"""Running a validated configuration end to end: solve, derive outputs, summarise, write."""
+
+import csv
+import dataclasses
+import json
+import pathlib
+import time
+
+import numpy as np
+
+from ._config import RunConfig
+from ._outputs import EXTRA_COLUMNS, TRAJECTORY_COLUMNS, UNITS, outputs, scales
+from ._progress import phase
+from ._simulate import Solution, simulate
+
+
+@dataclasses.dataclass
+class RunResult:
+    """A finished run: its configuration, raw solution, outputs (NumPy) and summary."""
+
+    config: RunConfig
+    solution: Solution
+    outputs: dict[str, np.ndarray]
+    summary: dict
+
+
+def _finite_max(a: np.ndarray) -> float | None:
+    a = a[np.isfinite(a)]
+    return float(np.max(a)) if a.size else None
+
+
+def metrics(o: dict[str, np.ndarray]) -> dict[str, float | None]:
+    """Headline figures of one run, from its outputs (SI; None where undefined)."""
+    err = o["tracking_error"]
+    has_plan = bool(np.any(np.isfinite(err)))
+    return {
+        "final_x": float(o["x"][-1]),
+        "final_y": float(o["y"][-1]),
+        "final_theta": float(o["theta"][-1]),
+        "final_theta_deg": float(np.rad2deg(o["theta"][-1])),
+        "max_Rc_over_R": _finite_max(o["Rc_over_R"]),
+        "mean_Rc_over_R": float(np.nanmean(o["Rc_over_R"])) if has_plan else None,
+        "max_F_over_P": _finite_max(np.abs(o["F_over_P"])),
+        "max_FM_over_P": _finite_max(np.abs(o["FM_over_P"])),
+        "rms_error": float(np.sqrt(np.mean(err**2))) if has_plan else None,
+        "max_error": float(np.max(err)) if has_plan else None,
+        "max_P": float(np.max(o["P"])),
+        "max_F": _finite_max(np.abs(o["F"])),
+        "max_M": _finite_max(np.abs(o["M"])),
+        "work": float(o["work"][-1]),
+        "dissipation": float(o["dissipation"][-1]),
+    }
+
+
+def run(config: RunConfig, *, quiet: bool = False) -> RunResult:
+    """Simulate ``config`` (raising `SimulationError` on solver failure), with progress."""
+    start = time.perf_counter()
+    with phase(f"compiling and integrating {config.name} ({config.duration:g} s simulated)",
+               quiet=quiet):  # fmt: skip
+        solution = simulate(config.model, config.ts, config.solver, name=config.name)
+        solution.ys.block_until_ready()
+    with phase("computing outputs", quiet=quiet):
+        out = {k: np.asarray(v) for k, v in outputs(config.model, solution).items()}
+    wall = time.perf_counter() - start
+    sc = scales(config.model)
+    from . import __version__
+
+    summary = {
+        "mole_jax_version": __version__,
+        "name": config.name,
+        "mode": "tracking" if config.tracking else "open_loop",
+        "configuration": config.resolved,
+        "solver": {
+            "method": config.resolved["solver"]["method"],
+            "rtol": config.solver.rtol,
+            "atol": config.solver.atol,
+            "max_steps": config.solver.max_steps,
+            "num_steps": int(solution.num_steps),
+            "num_accepted_steps": int(solution.num_accepted_steps),
+            "num_rejected_steps": int(solution.num_rejected_steps),
+            "num_saved": int(solution.ts.shape[0]),
+            "status": solution.message(),
+            "wall_time_s": wall,
+        },
+        "scales": {k: float(getattr(sc, k)) for k in
+                   ("k1", "k2", "g_r", "t1", "t2", "t_r", "v1", "v2", "friction_stiffness")},  # fmt: skip
+        "metrics": metrics(out),
+        "units": "SI (m, kg, s, N, rad); DLS in deg/30 m",
+    }
+    return RunResult(config=config, solution=solution, outputs=out, summary=summary)
+
+
+def write_trajectory_csv(o: dict[str, np.ndarray], path: pathlib.Path) -> None:
+    """One row per saved time; NaN is written as an empty field."""
+    columns = [*TRAJECTORY_COLUMNS, *EXTRA_COLUMNS]
+    data = np.stack([np.asarray(o[c], dtype=float) for c in columns], axis=1)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        for row in data:
+            writer.writerow(["" if not np.isfinite(v) else f"{v:.12g}" for v in row])
+
+
+def write_run(result: RunResult, out: pathlib.Path) -> None:
+    """Write ``trajectory.csv``, ``summary.json`` and ``trajectory.png`` into ``out``."""
+    from ._plot import plot_run
+
+    write_trajectory_csv(result.outputs, out / "trajectory.csv")
+    summary = dict(result.summary)
+    summary["columns"] = {c: UNITS[c] for c in (*TRAJECTORY_COLUMNS, *EXTRA_COLUMNS)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    plot_run(
+        result.outputs, out / "trajectory.png", title=result.config.name,
+        tracking=result.config.tracking,
+    )  # fmt: skip

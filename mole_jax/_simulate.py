@@ -1,0 +1,207 @@
+"""Integrating a `Model` with diffrax: one jitted call per run."""
+
+import dataclasses
+
+import diffrax
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ._custom_types import Array, Times
+from ._dynamics import Model
+
+#: Default step budget. Table 2 (5,000 s) takes about a thousand steps with the default
+#: solver; the budget leaves room for stiffer soils and tighter tolerances without
+#: paying for a huge one (memory for reverse-mode checkpoints grows with it).
+DEFAULT_MAX_STEPS = 16_384
+
+
+class SimulationError(RuntimeError):
+    """A run that the solver could not finish (step budget, non-finite state, ...)."""
+
+
+class Solution(eqx.Module):
+    """The raw result of a run: saved times and states, and solver statistics.
+
+    ``ys[i]`` is the state at ``ts[i]`` (components named by ``mole_jax.STATE_NAMES``).
+    ``result`` is diffrax's outcome code (0: success), ``finite`` whether every saved
+    state is finite. Use `mole_jax.outputs` for the derived quantities of MODEL.md
+    section 7.
+    """
+
+    ts: Times
+    ys: Array
+    result: Array
+    finite: Array
+    num_steps: Array
+    num_accepted_steps: Array
+    num_rejected_steps: Array
+
+    @property
+    def ok(self) -> Array:
+        """True where the run finished with a finite state."""
+        return (self.result == 0) & self.finite
+
+    def message(self) -> str:
+        """A human-readable status: ``"ok"`` or why the run failed."""
+        result = int(self.result)
+        if result != 0:
+            return _result_message(result)
+        if not bool(self.finite):
+            return "non-finite state (NaN or inf)"
+        return "ok"
+
+
+def _result_message(code: int) -> str:
+    messages = diffrax.RESULTS._index_to_message
+    if 0 <= code < len(messages) and messages[code]:
+        return messages[code]
+    return f"solver failure (code {code})"
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverConfig:
+    """Numerical settings of a run. Static except for the tolerances.
+
+    ``rtol``/``atol`` are passed as data (a new tolerance does not recompile); the
+    solver, step budget and adjoint are structure.
+
+    The default solver is ``Kvaerno5`` (an L-stable ESDIRK): the Table 2 PD system has an
+    eigenvalue near -6e4 1/s against runs of thousands of seconds (MODEL.md section 5), so
+    explicit solvers would need ~1e8 steps. ``Kvaerno3`` and ``ImplicitEuler`` work too;
+    explicit solvers (``Tsit5``, ``Dopri5``) are accepted for non-stiff open-loop runs.
+    """
+
+    solver: diffrax.AbstractSolver = dataclasses.field(default_factory=diffrax.Kvaerno5)
+    rtol: float = 1e-6
+    atol: float = 1e-9
+    max_steps: int = DEFAULT_MAX_STEPS
+    adjoint: diffrax.AbstractAdjoint = dataclasses.field(
+        default_factory=diffrax.RecursiveCheckpointAdjoint
+    )
+
+
+def _solve(
+    model: Model,
+    ts: Times,
+    rtol: Array,
+    atol: Array,
+    solver: diffrax.AbstractSolver,
+    adjoint: diffrax.AbstractAdjoint,
+    max_steps: int,
+) -> Solution:
+    """Traceable core: integrate from t = 0 and save at ``ts``."""
+    term = diffrax.ODETerm(model.vector_field)
+    controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    jumps = model.driver.jump_times()
+    if jumps is not None:
+        # A jump at (or past) the end is no jump for this run; stepping onto one exactly at
+        # t1 costs ~100 rejected steps in diffrax's clip controller, so move it out.
+        t1 = ts[-1]
+        jumps = jnp.where(jumps < t1 * (1 - 1e-10), jumps, 2 * t1 + 1)
+        controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
+    y0 = model.initial_state()
+    y0 = _check_model(model, y0)
+    sol = diffrax.diffeqsolve(
+        term,
+        solver,
+        t0=jnp.zeros((), ts.dtype),
+        t1=ts[-1],
+        dt0=None,
+        y0=y0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        adjoint=adjoint,
+        max_steps=max_steps,
+        throw=False,
+    )
+    ys = sol.ys
+    stats = sol.stats
+    return Solution(
+        ts=ts,
+        ys=ys,
+        result=jnp.asarray(sol.result._value),
+        finite=jnp.all(jnp.isfinite(ys)),
+        num_steps=stats["num_steps"],
+        num_accepted_steps=stats["num_accepted_steps"],
+        num_rejected_steps=stats["num_rejected_steps"],
+    )
+
+
+def _check_model(model: Model, y0: Array) -> Array:
+    """Traced checks of values that may arrive as tracers (vmap, grad)."""
+    robot = model.robot
+    bad = (robot.mass <= 0) | (robot.length <= 0) | (robot.inertia <= 0)
+    return eqx.error_if(y0, bad, "robot: mass, length and inertia must be > 0")
+
+
+@eqx.filter_jit
+def _solve_jit(model, ts, rtol, atol, solver, adjoint, max_steps):
+    return _solve(model, ts, rtol, atol, solver, adjoint, max_steps)
+
+
+def solve(model: Model, ts: Times, config: SolverConfig = SolverConfig()) -> Solution:
+    """Traceable form of `simulate` for callers that ``jit``/``vmap``/``grad`` themselves
+    (sweeps, calibration): never raises, check ``solution.ok``."""
+    dtype = ts.dtype
+    return _solve(
+        model,
+        ts,
+        jnp.asarray(config.rtol, dtype),
+        jnp.asarray(config.atol, dtype),
+        config.solver,
+        config.adjoint,
+        config.max_steps,
+    )
+
+
+def simulate(
+    model: Model,
+    ts: Times,
+    config: SolverConfig = SolverConfig(),
+    *,
+    name: str = "run",
+    throw: bool = True,
+) -> Solution:
+    """Integrate ``model`` from rest at ``t = 0`` and save the state at ``ts`` (s).
+
+    One jitted call: a second call with new parameter values (same structure, same
+    number of save times) reuses the compiled computation.
+
+    **Arguments:**
+
+    - `model`: the `Model`.
+    - `ts`: increasing save times, s, ``ts[-1]`` is the end of the run.
+    - `config`: the `SolverConfig`.
+    - `name`: names the run in error messages.
+    - `throw`: raise `SimulationError` if the solver fails (default); otherwise return
+      the `Solution` and let the caller inspect ``solution.ok``.
+    """
+    ts = jnp.asarray(ts, dtype=model.robot.mass.dtype)
+    if ts.ndim != 1 or ts.shape[0] < 1:
+        raise ValueError("ts must be a non-empty 1-D array of save times")
+    if not bool(jnp.all(jnp.diff(ts) > 0)) or not bool(ts[0] >= 0):
+        raise ValueError("ts must be increasing and >= 0")
+    dtype = ts.dtype
+    sol = _solve_jit(
+        model,
+        ts,
+        jnp.asarray(config.rtol, dtype),
+        jnp.asarray(config.atol, dtype),
+        config.solver,
+        config.adjoint,
+        config.max_steps,
+    )
+    if throw and not bool(sol.ok):
+        raise SimulationError(
+            f"{name}: {sol.message()} after {int(sol.num_steps)} steps "
+            f"(max_steps = {config.max_steps}, rtol = {config.rtol}, atol = {config.atol})"
+        )
+    return sol
+
+
+def save_times(duration: float, interval: float) -> np.ndarray:
+    """Evenly spaced save times from 0 to ``duration`` inclusive, about ``interval`` apart."""
+    n = max(int(np.ceil(duration / interval - 1e-9)), 1) + 1
+    return np.linspace(0.0, duration, n)
+
