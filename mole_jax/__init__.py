@@ -65,4 +65,6 @@ from ._simulate import (  # noqa: E402
     solve,
 )
 
+# Higher-level modules (sweeps, calibration) register their public names below.
+
 __version__ = "0.1.0"

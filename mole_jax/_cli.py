@@ -8,6 +8,7 @@ import sys
 #: ``run``. Imported lazily so ``--help`` stays quick.
 COMMANDS = {
     "simulate": "mole_jax._cli_simulate",
+    # other commands register here, one line each
 }
 
 _DESCRIPTION = """\

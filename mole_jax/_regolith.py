@@ -95,7 +95,8 @@ class LayeredProfile(AbstractProfile):
         smooth = w > 0
         w_safe = jnp.where(smooth, w, 1.0)
         u = (x[..., None] - self.interfaces) / w_safe
-        step = jnp.where(smooth, jax.nn.sigmoid(u), (x[..., None] >= self.interfaces))
+        sharp = (x[..., None] >= self.interfaces).astype(u.dtype)
+        step = jnp.where(smooth, jax.nn.sigmoid(u), sharp)
         return values[0] + jnp.sum(step * jnp.diff(values), axis=-1)
 
     def stiffness(self, x):
