@@ -23,10 +23,19 @@ def add_parser(sub) -> None:
         description=_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("config", nargs="?", type=pathlib.Path, metavar="CONFIG.toml",
-                   help="run configuration (default: Table 2 tracking on the Moon)")
-    p.add_argument("--out", type=pathlib.Path, metavar="DIR",
-                   help="output folder (default: a new folder under ./mole-out/)")
+    p.add_argument(
+        "config",
+        nargs="?",
+        type=pathlib.Path,
+        metavar="CONFIG.toml",
+        help="run configuration (default: Table 2 tracking on the Moon)",
+    )
+    p.add_argument(
+        "--out",
+        type=pathlib.Path,
+        metavar="DIR",
+        help="output folder (default: a new folder under ./mole-out/)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -36,16 +45,23 @@ def run(args) -> int:
     from ._io import atomic_dir, default_out_dir
     from ._progress import phase
     from ._run import run as run_config, write_run
+    from ._simulate import SimulationError
 
     config = load_run(args.config)
-    result = run_config(config, quiet=args.quiet)
+    try:
+        result = run_config(config, quiet=args.quiet)
+    except SimulationError as e:
+        raise SimulationError(f"{args.config or 'default run'}: {e}") from None
     out = args.out or default_out_dir("simulate")
     with phase(f"writing {out}", quiet=args.quiet), atomic_dir(out) as stage:
         write_run(result, stage)
     m = result.summary["metrics"]
     s = result.summary["solver"]
     print(f"wrote {out}/ (trajectory.csv, summary.json, trajectory.png)")
-    line = f"  final depth {m['final_x']:.4g} m, y {m['final_y']:.4g} m, theta {m['final_theta_deg']:.4g} deg"
+    line = (
+        f"  final depth {m['final_x']:.4g} m, y {m['final_y']:.4g} m, "
+        f"theta {m['final_theta_deg']:.4g} deg"
+    )
     if m["rms_error"] is not None:
         line += f"; tracking error RMS {m['rms_error']:.3g} m, max Rc/R {m['max_Rc_over_R']:.5g}"
     print(line)

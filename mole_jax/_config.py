@@ -76,7 +76,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "speed": 0.002,
     },
     "drive": {"lateral": 0.0, "duration": 60.0},
-    "solver": {"method": DEFAULT_SOLVER, "rtol": 1e-6, "atol": 1e-9, "max_steps": DEFAULT_MAX_STEPS},
+    "solver": {
+        "method": DEFAULT_SOLVER, "rtol": 1e-6, "atol": 1e-9, "max_steps": DEFAULT_MAX_STEPS,
+    },
 }  # fmt: skip
 _SOIL_DEFAULTS = {
     "constant": {"k1": 10.0, "k2": 5.0},
@@ -123,7 +125,9 @@ def read_toml(path: str | pathlib.Path) -> dict:
         raise ConfigError(f"{path}: invalid TOML: {e}") from None
 
 
-def load_run(source: str | pathlib.Path | dict | None = None, *, name: str | None = None) -> RunConfig:
+def load_run(
+    source: str | pathlib.Path | dict | None = None, *, name: str | None = None
+) -> RunConfig:
     """Validate a run configuration and build its `RunConfig`.
 
     **Arguments:**
@@ -321,8 +325,10 @@ def _build_soil(raw: dict, g: float) -> tuple[Regolith, dict]:
         profile, vals = ConstantProfile(k1, k2), {"k1": k1, "k2": k2}
     elif model == "linear":
         sa = _number("soil.slope_axial", values["slope_axial"], nonnegative=True)
-        sl = (sa * ratio if ratio is not None
-              else _number("soil.slope_lateral", values["slope_lateral"], nonnegative=True))  # fmt: skip
+        if ratio is not None:
+            sl = sa * ratio
+        else:
+            sl = _number("soil.slope_lateral", values["slope_lateral"], nonnegative=True)
         profile, vals = LinearProfile(sa, sl), {"slope_axial": sa, "slope_lateral": sl}
     elif model == "layered":
         for k in ("interfaces", "k1"):
@@ -358,8 +364,10 @@ def _build_soil(raw: dict, g: float) -> tuple[Regolith, dict]:
         if any(b <= a for a, b in zip(depth, depth[1:], strict=False)):
             raise ConfigError(f"soil.depth must be strictly increasing, got {depth}")
         k1 = _numbers("soil.k1", values["k1"], length=len(depth), nonnegative=True)
-        k2 = ([v * ratio for v in k1] if ratio is not None
-              else _numbers("soil.k2", values["k2"], length=len(depth), nonnegative=True))  # fmt: skip
+        if ratio is not None:
+            k2 = [v * ratio for v in k1]
+        else:
+            k2 = _numbers("soil.k2", values["k2"], length=len(depth), nonnegative=True)
         profile, vals = TabulatedProfile(depth, k1, k2), {"depth": depth, "k1": k1, "k2": k2}
     regolith = Regolith(
         profile=profile,
@@ -383,7 +391,9 @@ def _build_drive(raw: dict, robot: Robot, sc) -> tuple[OpenLoop, float, dict]:
     if "thrust_bar" in t:
         pbar = _number("drive.thrust_bar", t["thrust_bar"])
         if pbar != 0 and not k_ref > 0:
-            raise ConfigError("drive.thrust_bar needs a positive reference stiffness k1; give drive.thrust")
+            raise ConfigError(
+                "drive.thrust_bar needs a positive reference stiffness k1; give drive.thrust"
+            )
         thrust = pbar * k_ref * float(robot.length)
         out["thrust_bar"] = pbar
     else:
@@ -413,14 +423,18 @@ def _build_tracking(raw: dict) -> tuple[PDTracking, float, dict, dict]:
     c = _table(raw, "control", _TABLES["control"])
     kp = _numbers("control.kp", c.get("kp", DEFAULTS["control"]["kp"]), length=3, nonnegative=True)
     kd = _numbers("control.kd", c.get("kd", DEFAULTS["control"]["kd"]), length=3, nonnegative=True)
-    act = _choice("control.actuation", c.get("actuation", "independent"), ("independent", "lateral"))
+    act = _choice(
+        "control.actuation", c.get("actuation", "independent"), ("independent", "lateral")
+    )
     control = {"kp": kp, "kd": kd, "actuation": act}
 
     p = _table(raw, "plan", _TABLES["plan"])
     if "radius" in p and "dls" in p:
         raise ConfigError("give plan.radius or plan.dls (deg/30 m), not both")
     d = DEFAULTS["plan"]
-    kickoff = _number("plan.kickoff_depth", p.get("kickoff_depth", d["kickoff_depth"]), nonnegative=True)
+    kickoff = _number(
+        "plan.kickoff_depth", p.get("kickoff_depth", d["kickoff_depth"]), nonnegative=True
+    )
     if "dls" in p:
         dls = _number("plan.dls", p["dls"], positive=True)
         radius = float(radius_from_dls(dls))

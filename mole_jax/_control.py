@@ -75,13 +75,14 @@ class PDTracking(AbstractDriver):
     def __check_init__(self):
         if self.actuation not in ("independent", "lateral"):
             raise ValueError(
-                "control.actuation must be 'independent' or 'lateral', "
-                f"got {self.actuation!r}"
+                f"control.actuation must be 'independent' or 'lateral', got {self.actuation!r}"
             )
         for name in ("kp", "kd"):
             value = getattr(self, name)
             if value.shape != (3,):
-                raise ValueError(f"control.{name} must be a list of 3 numbers, got shape {value.shape}")
+                raise ValueError(
+                    f"control.{name} must be a list of 3 numbers, got shape {value.shape}"
+                )
             if is_concrete(value) and not bool(jnp.all(value >= 0)):
                 raise ValueError(f"control.{name} must be >= 0, got {value}")
 

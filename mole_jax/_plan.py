@@ -98,7 +98,9 @@ class Plan(eqx.Module):
         else:
             radius = eqx.error_if(radius, radius <= 0, "plan.radius must be > 0")
         lengths = jnp.stack([kickoff, radius * jnp.abs(angle), tangent])
-        curvatures = jnp.stack([jnp.zeros_like(radius), jnp.sign(angle) / radius, jnp.zeros_like(radius)])
+        curvatures = jnp.stack(
+            [jnp.zeros_like(radius), jnp.sign(angle) / radius, jnp.zeros_like(radius)]
+        )
         return cls(lengths=lengths, curvatures=curvatures, speed=speed)
 
     # ----------------------------------------------------------------------------------

@@ -243,9 +243,7 @@ class Regolith(eqx.Module):
 
     def __check_init__(self):
         if self.memory not in ("incremental", "total"):
-            raise ValueError(
-                f"soil.memory must be 'incremental' or 'total', got {self.memory!r}"
-            )
+            raise ValueError(f"soil.memory must be 'incremental' or 'total', got {self.memory!r}")
         _check_nonnegative("soil.friction", self.friction)
         _check_nonnegative("soil.density", self.density)
         _check_nonnegative("gravity", self.gravity)

@@ -61,4 +61,3 @@ class Robot(eqx.Module):
     def inertia(self) -> Array:
         """``J_0 = m (a^3 + b^3) / (3 L_B)``, kg m^2 (Eq. 6)."""
         return self.mass * self.lever_integral
-

@@ -82,8 +82,10 @@ def run(config: RunConfig, *, quiet: bool = False) -> RunResult:
             "status": solution.message(),
             "wall_time_s": wall,
         },
-        "scales": {k: float(getattr(sc, k)) for k in
-                   ("k1", "k2", "g_r", "t1", "t2", "t_r", "v1", "v2", "friction_stiffness")},  # fmt: skip
+        "scales": {
+            k: float(getattr(sc, k))
+            for k in ("k1", "k2", "g_r", "t1", "t2", "t_r", "v1", "v2", "friction_stiffness")
+        },  # fmt: skip
         "metrics": metrics(out),
         "units": "SI (m, kg, s, N, rad); DLS in deg/30 m",
     }

@@ -66,13 +66,13 @@ class SolverConfig:
     ``rtol``/``atol`` are passed as data (a new tolerance does not recompile); the
     solver, step budget and adjoint are structure.
 
-    The default solver is ``Kvaerno5`` (an L-stable ESDIRK): the Table 2 PD system has an
+    The default solver is ``Kvaerno3`` (an L-stable ESDIRK): the Table 2 PD system has an
     eigenvalue near -6e4 1/s against runs of thousands of seconds (MODEL.md section 5), so
-    explicit solvers would need ~1e8 steps. ``Kvaerno3`` and ``ImplicitEuler`` work too;
+    explicit solvers would need ~1e8 steps. ``Kvaerno5`` and ``ImplicitEuler`` work too;
     explicit solvers (``Tsit5``, ``Dopri5``) are accepted for non-stiff open-loop runs.
     """
 
-    solver: diffrax.AbstractSolver = dataclasses.field(default_factory=diffrax.Kvaerno5)
+    solver: diffrax.AbstractSolver = dataclasses.field(default_factory=diffrax.Kvaerno3)
     rtol: float = 1e-6
     atol: float = 1e-9
     max_steps: int = DEFAULT_MAX_STEPS
@@ -91,14 +91,30 @@ def _solve(
     max_steps: int,
 ) -> Solution:
     """Traceable core: integrate from t = 0 and save at ``ts``."""
-    term = diffrax.ODETerm(model.vector_field)
+    t1 = ts[-1]
+    # Discontinuities (the plan's segment changes, its end) are bracketed by a margin of
+    # JUMP_ULPS ulps, and the vector field never sees a time past t1 (1 - margin): see
+    # `_jump_margin`. This takes the Table 2 run from 490 to 313 steps at rtol 1e-6
+    # (236 -> 92 at rtol 1e-4), the same solution.
+    margin = _jump_margin(ts.dtype)
+    t_last = t1 * (1 - margin)
+
+    def vector_field(t, z, args):
+        return model.vector_field(jnp.minimum(t, t_last), z, args)
+
+    term = diffrax.ODETerm(vector_field)
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
     jumps = model.driver.jump_times()
     if jumps is not None:
-        # A jump at (or past) the end is no jump for this run; stepping onto one exactly at
-        # t1 costs ~100 rejected steps in diffrax's clip controller, so move it out.
-        t1 = ts[-1]
-        jumps = jnp.where(jumps < t1 * (1 - 1e-10), jumps, 2 * t1 + 1)
+        # A jump at or before t0, or in the last margin before t1, is no jump for this run.
+        inside = (jumps > 0) & (jumps * (1 + margin) < t_last)
+        far = 2 * t1 + 1
+        jumps = jnp.concatenate(
+            [
+                jnp.where(inside, jumps * (1 - margin), far),
+                jnp.where(inside, jumps * (1 + margin), far),
+            ]
+        )
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
     y0 = model.initial_state()
     y0 = _check_model(model, y0)
@@ -126,6 +142,26 @@ def _solve(
         num_accepted_steps=stats["num_accepted_steps"],
         num_rejected_steps=stats["num_rejected_steps"],
     )
+
+
+#: Half-width, in units of the float type's eps (relative), of the bracket around each jump.
+JUMP_ULPS = 16
+
+
+def _jump_margin(dtype) -> float:
+    """Relative margin around a jump time ``J``: the solver steps to ``J (1 - margin)`` and
+    on from ``J (1 + margin)`` (a step of ~1e-11 s in float64 crosses the jump itself).
+
+    diffrax's `ClipStepSizeController` steps to ``prevbefore(J)`` and resumes at
+    ``nextafter(J)``, but a stage time ``t0 + c (t1 - t0)`` (``c = 1``) can round up onto
+    ``J`` itself, and in a run that ends with the plan the last stage lands on ``t1``,
+    where the plan has stopped. Either way the step sees the jump, is rejected, and the
+    solver creeps up to it in ~30 shrinking steps (Zeno-like). A bracket wider than the
+    rounding keeps every stage on one side of the jump. Solvers with stages beyond the step
+    end (``Kvaerno4``, ``Kvaerno5``: ``c = 1.15, 1.23``) still see jumps inside a step:
+    ``Kvaerno3`` (all ``c <= 1``) is the default.
+    """
+    return float(JUMP_ULPS * jnp.finfo(dtype).eps)
 
 
 def _check_model(model: Model, y0: Array) -> Array:
@@ -194,7 +230,7 @@ def simulate(
     )
     if throw and not bool(sol.ok):
         raise SimulationError(
-            f"{name}: {sol.message()} after {int(sol.num_steps)} steps "
+            f"{name}: solver failed after {int(sol.num_steps)} steps: {sol.message()} "
             f"(max_steps = {config.max_steps}, rtol = {config.rtol}, atol = {config.atol})"
         )
     return sol
@@ -204,4 +240,3 @@ def save_times(duration: float, interval: float) -> np.ndarray:
     """Evenly spaced save times from 0 to ``duration`` inclusive, about ``interval`` apart."""
     n = max(int(np.ceil(duration / interval - 1e-9)), 1) + 1
     return np.linspace(0.0, duration, n)
-

@@ -1,0 +1,101 @@
+"""Parameters are data (no recompiles), vmap equals a loop, failures are errors."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mole_jax as mj
+from mole_jax import _simulate
+
+RAW = {"plan": {"kickoff_depth": 0.5, "radius": 20.0, "angle_deg": 5.0, "total_depth": 3.0,
+                "speed": 0.01}}  # fmt: skip
+N_SAVE = 41
+
+
+def _variant(i):
+    raw = {
+        "soil": {"k1": 10.0 + 5 * i, "k2": 5.0 + i},
+        "damping": {"cx": 10.0 * (1 + i)},
+        "control": {"kp": [1e3 * (1 + i), 8e3, 1e4]},
+        "plan": {**RAW["plan"], "radius": 20.0 + 10 * i},
+    }
+    return mj.load_run(raw)
+
+
+def _cache_size():
+    return _simulate._solve_jit._cached._cache_size()
+
+
+def test_new_values_do_not_recompile():
+    cfgs = [_variant(i) for i in range(3)]
+    ts = np.linspace(0.0, 250.0, N_SAVE)
+    mj.simulate(cfgs[0].model, ts)
+    before = _cache_size()
+    finals = []
+    for cfg in cfgs[1:]:
+        finals.append(float(mj.simulate(cfg.model, ts).ys[-1, 1]))
+    assert _cache_size() == before
+    assert finals[0] != finals[1]  # the values did reach the computation
+    # New tolerances are data too.
+    mj.simulate(cfgs[0].model, ts, mj.SolverConfig(rtol=1e-7, atol=1e-10))
+    assert _cache_size() == before
+
+
+def test_traced_solve_traces_once():
+    """`solve` under a user's jit: one trace serves every parameter value."""
+
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def final_y(model, ts):
+        return mj.solve(model, ts).ys[-1, 1]
+
+    f = eqx.filter_jit(final_y)
+    ts = jnp.linspace(0.0, 250.0, N_SAVE)
+    values = [float(f(_variant(i).model, ts)) for i in range(3)]
+    assert len(set(values)) == 3
+
+
+def test_vmap_equals_loop():
+    models = [_variant(i).model for i in range(4)]
+    ts = jnp.linspace(0.0, 250.0, N_SAVE)
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *models)
+    batched = eqx.filter_jit(eqx.filter_vmap(mj.solve, in_axes=(0, None)))(stacked, ts)
+    outs = eqx.filter_vmap(mj.outputs)(stacked, batched)
+    for i, model in enumerate(models):
+        single = mj.simulate(model, ts)
+        np.testing.assert_allclose(np.asarray(batched.ys[i]), np.asarray(single.ys), rtol=1e-9,
+                                   atol=1e-12)  # fmt: skip
+        ref = mj.outputs(model, single)
+        np.testing.assert_allclose(np.asarray(outs["Rc_over_R"][i]), np.asarray(ref["Rc_over_R"]),
+                                   rtol=1e-9)  # fmt: skip
+    assert bool(jnp.all(batched.ok))
+
+
+def test_max_steps_is_an_error_naming_the_run():
+    cfg = _variant(0)
+    ts = np.linspace(0.0, 250.0, N_SAVE)
+    with pytest.raises(
+        mj.SimulationError,
+        match=r"my-run: solver failed after \d+ steps: The maximum number of solver steps",
+    ):
+        mj.simulate(cfg.model, ts, mj.SolverConfig(max_steps=10), name="my-run")
+    sol = mj.simulate(cfg.model, ts, mj.SolverConfig(max_steps=10), throw=False)
+    assert not bool(sol.ok) and "maximum number" in sol.message()
+
+
+def test_nan_parameter_is_an_error_not_nan_output():
+    cfg = _variant(0)
+    ts = np.linspace(0.0, 250.0, N_SAVE)
+    bad = eqx.tree_at(lambda m: m.regolith.profile.k1, cfg.model, jnp.asarray(jnp.nan))
+    with pytest.raises(mj.SimulationError, match="nan-run"):
+        mj.simulate(bad, ts, name="nan-run")
+
+
+def test_traced_check_on_mass():
+    """Values that arrive traced are checked with eqx.error_if inside the solve."""
+    cfg = _variant(0)
+    ts = jnp.linspace(0.0, 250.0, N_SAVE)
+    bad = eqx.tree_at(lambda m: m.robot.mass, cfg.model, jnp.asarray(-1.0))
+    with pytest.raises(Exception, match="mass"):
+        eqx.filter_jit(mj.solve)(bad, ts).ys.block_until_ready()
