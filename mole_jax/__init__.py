@@ -15,6 +15,15 @@ import jax as _jax
 if _os.environ.get("MOLE_JAX_ENABLE_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
+from ._calibrate import (  # noqa: E402
+    CalibrationProblem,
+    CalibrationResult,
+    Reference,
+    build_problem,
+    calibrate,
+    plot_fit,
+    read_reference_csv,
+)
 from ._config import (  # noqa: E402
     SOLVERS,
     ConfigError,
@@ -64,7 +73,74 @@ from ._simulate import (  # noqa: E402
     simulate,
     solve,
 )
-
-# Higher-level modules (sweeps, calibration) register their public names below.
+from ._sweep import (  # noqa: E402
+    Sweep,
+    SweepError,
+    SweepSpec,
+    load_sweep,
+    prepare as prepare_sweep,
+    sweep,
+)
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "AbstractDriver",
+    "AbstractProfile",
+    "AbstractProjection",
+    "borehole_ratio",
+    "build_problem",
+    "calibrate",
+    "CalibrationProblem",
+    "CalibrationResult",
+    "ConfigError",
+    "ConstantProfile",
+    "Damping",
+    "DEFAULT_MAX_STEPS",
+    "dls_from_radius",
+    "DLS_LENGTH",
+    "EXTRA_COLUMNS",
+    "GRAVITY",
+    "gravity_value",
+    "LayeredProfile",
+    "LinearProfile",
+    "load_run",
+    "load_sweep",
+    "Model",
+    "N_STATE",
+    "OpenLoop",
+    "outputs",
+    "P_THRESHOLD",
+    "PaperProjection",
+    "PDTracking",
+    "Plan",
+    "plot_fit",
+    "prepare_sweep",
+    "radius_from_dls",
+    "read_reference_csv",
+    "read_toml",
+    "Reference",
+    "Regolith",
+    "Robot",
+    "RunConfig",
+    "save_times",
+    "Scales",
+    "scales",
+    "simulate",
+    "SimulationError",
+    "Solution",
+    "solve",
+    "SolverConfig",
+    "SOLVERS",
+    "STATE_NAMES",
+    "Sweep",
+    "sweep",
+    "SweepError",
+    "SweepSpec",
+    "TABLE2_KD",
+    "TABLE2_KP",
+    "TabulatedProfile",
+    "TensorProjection",
+    "TRAJECTORY_COLUMNS",
+    "UNITS",
+]

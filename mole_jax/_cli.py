@@ -8,6 +8,9 @@ import sys
 #: ``run``. Imported lazily so ``--help`` stays quick.
 COMMANDS = {
     "simulate": "mole_jax._cli_simulate",
+    "calibrate": "mole_jax._cli_calibrate",
+    "sweep": "mole_jax._cli_sweep",
+    "figures": "mole_jax._cli_figures",
     # other commands register here, one line each
 }
 
@@ -29,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"mole-jax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name, module in COMMANDS.items():
+    for module in COMMANDS.values():
         importlib.import_module(module).add_parser(sub)
     return parser
 

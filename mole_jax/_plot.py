@@ -82,6 +82,7 @@ def _plot_tracking(plt, o):
     a.set_title("borehole enlargement (Fig. 15b)")
     for a in ax.flat:
         a.grid(alpha=0.3)
+        a.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4), useMathText=True)
     return fig
 
 

@@ -111,7 +111,10 @@ def write_run(result: RunResult, out: pathlib.Path) -> None:
     summary = dict(result.summary)
     summary["columns"] = {c: UNITS[c] for c in (*TRAJECTORY_COLUMNS, *EXTRA_COLUMNS)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    mode = "PD tracking" if result.config.tracking else "open loop"
+    gravity = result.config.resolved["gravity"]
     plot_run(
-        result.outputs, out / "trajectory.png", title=result.config.name,
+        result.outputs, out / "trajectory.png",
+        title=f"{result.config.name}: {mode}, gravity {gravity}",
         tracking=result.config.tracking,
     )  # fmt: skip

@@ -103,23 +103,33 @@ def test_gradient_gains(base, gradient, key, index):
 PLAN_KEYS = ("radius", "angle_deg", "kickoff_depth")
 
 
-def test_gradient_plan_parameters(base):
+def test_gradient_plan_parameters(base, gradient):
     """Through `Plan.dogleg`: moving the arc also moves the times where the planned
-    rate jumps (which the solver steps onto); diffrax differentiates through them."""
+    rate jumps (which the solver steps onto); diffrax differentiates through them.
+
+    The gradient with respect to the plan's fields (from the solve) is chained with the
+    Jacobian of `Plan.dogleg`, and compared with finite differences of the whole loss
+    (both reuse the compiled solve: the plan's fields are data).
+    """
     model, ts = base
     params = dict(RAW["plan"])
     speed = params.pop("speed")
 
-    def f(values):
-        plan = mj.Plan.dogleg(
+    def plan_of(values):
+        return mj.Plan.dogleg(
             **{**params, **dict(zip(PLAN_KEYS, values, strict=True))}, speed=speed
         )
-        return _scalar(eqx.tree_at(lambda m: m.driver.plan, model, plan), ts)
 
     v0 = jnp.asarray([params[k] for k in PLAN_KEYS])
-    g = np.asarray(jax.jit(jax.grad(f))(v0))
-    fj = jax.jit(f)
+    jac = jax.jacfwd(lambda v: (plan_of(v).lengths, plan_of(v).curvatures))(v0)
+    g_plan = gradient.driver.plan
+    g = np.asarray(g_plan.lengths @ jac[0] + g_plan.curvatures @ jac[1])
     for i, key in enumerate(PLAN_KEYS):
         h = 1e-6 * abs(float(v0[i]))
-        fd = (float(fj(v0.at[i].add(h))) - float(fj(v0.at[i].add(-h)))) / (2 * h)
+
+        def shifted(delta, i=i):
+            plan = plan_of(v0.at[i].add(delta))
+            return float(loss(eqx.tree_at(lambda m: m.driver.plan, model, plan), ts))
+
+        fd = (shifted(h) - shifted(-h)) / (2 * h)
         assert g[i] == pytest.approx(fd, rel=2e-4, abs=1e-7), (key, g[i], fd)
