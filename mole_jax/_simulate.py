@@ -94,8 +94,8 @@ def _solve(
     t1 = ts[-1]
     # Discontinuities (the plan's segment changes, its end) are bracketed by a margin of
     # JUMP_ULPS ulps, and the vector field never sees a time past t1 (1 - margin): see
-    # `_jump_margin`. This takes the Table 2 run from 490 to 313 steps at rtol 1e-6
-    # (236 -> 92 at rtol 1e-4), the same solution.
+    # `_jump_margin`. This takes the Table 2 run from 490 to 294 steps at rtol 1e-6
+    # (236 -> 92 at rtol 1e-4, 74 -> 49 at 1e-2), with the same or smaller errors.
     margin = _jump_margin(ts.dtype)
     t_last = t1 * (1 - margin)
 
@@ -213,22 +213,24 @@ def simulate(
     - `throw`: raise `SimulationError` if the solver fails (default); otherwise return
       the `Solution` and let the caller inspect ``solution.ok``.
     """
-    ts = jnp.asarray(ts, dtype=model.robot.mass.dtype)
-    if ts.ndim != 1 or ts.shape[0] < 1:
+    dtype = model.robot.mass.dtype
+    # Checked on the host (NumPy): device round trips here would cost as much as a
+    # loosely-toleranced run itself (~2 ms measured).
+    ts_host = np.asarray(ts, dtype=dtype)
+    if ts_host.ndim != 1 or ts_host.shape[0] < 1:
         raise ValueError("ts must be a non-empty 1-D array of save times")
-    if not bool(jnp.all(jnp.diff(ts) > 0)) or not bool(ts[0] >= 0):
+    if not (np.all(np.diff(ts_host) > 0) and ts_host[0] >= 0):
         raise ValueError("ts must be increasing and >= 0")
-    dtype = ts.dtype
     sol = _solve_jit(
         model,
-        ts,
-        jnp.asarray(config.rtol, dtype),
-        jnp.asarray(config.atol, dtype),
+        ts_host,
+        np.asarray(config.rtol, dtype),
+        np.asarray(config.atol, dtype),
         config.solver,
         config.adjoint,
         config.max_steps,
     )
-    if throw and not bool(sol.ok):
+    if throw and not (int(sol.result) == 0 and bool(sol.finite)):
         raise SimulationError(
             f"{name}: solver failed after {int(sol.num_steps)} steps: {sol.message()} "
             f"(max_steps = {config.max_steps}, rtol = {config.rtol}, atol = {config.atol})"

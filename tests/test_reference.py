@@ -60,3 +60,10 @@ def test_table2_reference_tight(reference_dir):
     for col in ("x", "y", "theta", "P", "M", "Rc_over_R"):
         err = np.max(np.abs(np.asarray(out[col]) - ref[col])) / np.ptp(ref[col])
         assert err < 1e-7, (col, err)
+
+
+def test_shipped_copy_matches_shared(reference_dir, shared_reference_dir):
+    shared = sorted(p.name for p in shared_reference_dir.iterdir())
+    assert shared == sorted(p.name for p in reference_dir.iterdir())
+    for name in shared:
+        assert (reference_dir / name).read_bytes() == (shared_reference_dir / name).read_bytes()
