@@ -178,7 +178,11 @@ def _solve_jit(model, ts, rtol, atol, solver, adjoint, max_steps):
 
 def solve(model: Model, ts: Times, config: SolverConfig = SolverConfig()) -> Solution:
     """Traceable form of `simulate` for callers that ``jit``/``vmap``/``grad`` themselves
-    (sweeps, calibration): never raises, check ``solution.ok``."""
+    (sweeps, calibration). Solver failures (step budget, non-finite state) do not raise:
+    check ``solution.ok``. One exception: parameters that make the implicit stages' linear
+    system non-finite (NaN or inf Jacobian) raise lineax's ``EquinoxRuntimeError`` from
+    inside the root finder; callers probing arbitrary parameter values (line searches)
+    should catch it, as `mole_jax.calibrate` does."""
     dtype = ts.dtype
     return _solve(
         model,
