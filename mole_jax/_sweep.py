@@ -816,13 +816,14 @@ def _dataset(sw: Sweep, cols, status, num_steps, memory, timing):
 
 
 def member_table(ds) -> tuple[list[str], list[list]]:
-    """Rows of ``summary.csv``: member index, swept values, then `SUMMARY_CSV_COLUMNS`."""
+    """Rows of ``summary.csv``: swept values, then `SUMMARY_CSV_COLUMNS`, then the member
+    index (last, so the first columns are the swept keys as INTERFACE.md says)."""
     keys = json.loads(ds.attrs["swept_keys"])
     flat = ds.stack(_m=list(ds["status"].dims)) if ds["status"].ndim > 1 else ds
     dim = flat["status"].dims[0]
     rows = []
     for i in range(flat.sizes[dim]):
-        row = [i]
+        row = []
         for k in keys:
             v = flat[k].values[i]
             row.append(v.item() if hasattr(v, "item") else v)
@@ -830,8 +831,9 @@ def member_table(ds) -> tuple[list[str], list[list]]:
             v = flat[_CSV_SOURCE.get(c, c)].values[i]
             v = v.item() if hasattr(v, "item") else v
             row.append(v)
+        row.append(i)
         rows.append(row)
-    return ["member", *keys, *SUMMARY_CSV_COLUMNS], rows
+    return [*keys, *SUMMARY_CSV_COLUMNS, "member"], rows
 
 
 def write_summary_csv(ds, path: pathlib.Path) -> None:

@@ -389,7 +389,7 @@ def test_cli_sweep_writes_dataset_csv_and_plots(tmp_path, capsys):
     np.testing.assert_array_equal(ds["plan.angle_deg"].values, [3.0, -5.0])
     lines = (out / "summary.csv").read_text().splitlines()
     header = lines[0].split(",")
-    assert header[:3] == ["member", "plan.radius", "plan.angle_deg"]
+    assert header[:2] == ["plan.radius", "plan.angle_deg"] and header[-1] == "member"
     for col in (
         "final_x",
         "final_y",
