@@ -152,3 +152,13 @@ def test_help_explains_itself():
         [sys.executable, "-m", "mole_jax", "--help"], capture_output=True, text=True, check=True
     )
     assert "simulate" in top.stdout and "deg/30 m" in top.stdout
+
+
+def test_shipped_examples_are_valid():
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    cfg = mj.load_run(root / "examples" / "layered.toml")
+    assert cfg.tracking and cfg.resolved["soil"]["k2"] == [0.5, 50.0, 0.5]
+    spec = mj.load_sweep(root / "examples" / "sweep_dls_speed.toml")
+    assert spec.axes["plan.radius"] == [30.0, 100.0, 300.0] and spec.mode == "grid"
