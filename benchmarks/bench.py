@@ -44,6 +44,7 @@ import scipy  # noqa: E402
 import scipy_reference as sr  # noqa: E402
 
 import mole_jax  # noqa: E402
+from mole_jax._config import DEFAULT_SOLVER  # noqa: E402
 from mole_jax._plan import Plan  # noqa: E402
 
 #: Accuracy target: max over the saved times of the position error |r - r_ref|, m.
@@ -233,8 +234,12 @@ def section_single(ctx: dict, quick: bool) -> dict:
     out["methods"]["numpy_fixed_step"] = fixed
     print(f"  numpy fixed step: dt {chosen}", _fmt_timing(fixed.get("timing")), flush=True)
 
-    # mole_jax: the default solver (and Kvaerno5 in the full run), jitted.
-    solvers = ["kvaerno3"] if quick else ["kvaerno3", "kvaerno5", "implicit_euler"]
+    # mole_jax: the default solver and diffrax's ESDIRK (the others in the full run), jitted.
+    solvers = (
+        ["rodas4p2", "kvaerno3"]
+        if quick
+        else ["rodas4p2", "rodas4p", "ros3", "kvaerno3", "kvaerno5", "implicit_euler"]
+    )
     for name in solvers:
         runner = MoleRunner(name, ts)
         errors, steps = [], {}
@@ -253,8 +258,8 @@ def section_single(ctx: dict, quick: bool) -> dict:
                          num_rejected=int(sol.num_rejected_steps))  # fmt: skip
         out["methods"][f"mole_jax_{name}"] = entry
         print(f"  mole_jax {name}: rtol {chosen}", _fmt_timing(entry.get("timing")), flush=True)
-        if name == "kvaerno3":
-            ctx["runner"] = runner
+        if name == DEFAULT_SOLVER:
+            out["loop_floor"] = _loop_floor(runner, entry, repeats_jax)
 
     # The project's defaults (rtol 1e-6, atol 1e-9, t1/10 saves = 25,182 times).
     if not quick:
@@ -269,6 +274,33 @@ def section_single(ctx: dict, quick: bool) -> dict:
         ctx["best_scipy"] = (best_scipy.removeprefix("scipy_"), s["rtol"])
         ctx["best_jax"] = (j["solver"], j["rtol"])
     return out
+
+
+def _loop_floor(runner: "MoleRunner", entry: dict, repeats: int) -> dict:
+    """What the solve costs without the model: the same solver, tolerance, save times and
+    step budget on a linear 11-state ODE ``y' = A y + b`` (A the model's Jacobian in the
+    arc), whose evaluations cost next to nothing. Its time per step is the floor set by
+    diffrax's loop and the solver's linear algebra on this CPU."""
+    if entry.get("rtol") is None:
+        return {}
+    model = runner.model
+    z = jnp.full(11, 0.1)
+    a = jax.jacfwd(lambda y: model.vector_field(jnp.asarray(2000.0), y))(z)
+    ts, rtol = runner.ts, entry["rtol"]
+
+    def linear(rtol):
+        return diffrax.diffeqsolve(
+            diffrax.ODETerm(lambda t, y, args: a @ y + 1e-3), runner.solver, 0.0, ts[-1],
+            None, jnp.zeros(11), saveat=diffrax.SaveAt(ts=ts),
+            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=rtol * ATOL_RATIO),
+            max_steps=mole_jax.DEFAULT_MAX_STEPS,
+        )  # fmt: skip
+
+    run = jax.jit(linear)
+    sol = jax.block_until_ready(run(rtol))
+    timing = median_time(lambda: jax.block_until_ready(run(rtol)), repeats)
+    return {"num_steps": int(sol.stats["num_steps"]), "timing": timing,
+            "model_num_steps": entry["num_steps"], "model_timing": entry["timing"]}  # fmt: skip
 
 
 def _defaults_run(repeats: int) -> dict:
@@ -296,7 +328,7 @@ def _fmt_timing(t):
 def section_batch(ctx: dict, quick: bool) -> dict:
     """Batched sweep throughput of vmap(solve) against the serial scipy loop."""
     ts = jnp.asarray(ctx["ts"])
-    solver_name, rtol = ctx.get("best_jax", ("kvaerno3", 1e-4))
+    solver_name, rtol = ctx.get("best_jax", ("rodas4p2", 1e-4))
     solver = mole_jax.SOLVERS[solver_name]()
     config = mole_jax.SolverConfig(solver=solver, rtol=rtol, atol=rtol * ATOL_RATIO)
     base = mole_jax.load_run(None).model
@@ -325,6 +357,8 @@ def section_batch(ctx: dict, quick: bool) -> dict:
                                      rtol=1e-11, atol=1e-13)  # fmt: skip
                 out["member_errors_m"][f"radius_{r:g}"] = position_error(sol.ys[i], tight["y"])
 
+    out["devices"] = _batch_on_devices(solver_name, rtol, (8,) if quick else (1024, 4096))
+
     method, s_rtol = ctx.get("best_scipy", ("LSODA", 1e-4))
     k = 2 if quick else 8
     radii = np.linspace(80.0, 120.0, k)
@@ -340,13 +374,75 @@ def section_batch(ctx: dict, quick: bool) -> dict:
     best = max(out["mole_jax"], key=lambda r: r["runs_per_s"])
     out["best_batch"] = best["batch"]
     out["speedup"] = best["runs_per_s"] / out["scipy"]["runs_per_s"]
+    rows = out["devices"].get("rows", [])
+    if rows:
+        best_dev = max(rows, key=lambda r: r["runs_per_s"])
+        out["best_devices_batch"] = best_dev["batch"]
+        out["speedup_devices"] = best_dev["runs_per_s"] / out["scipy"]["runs_per_s"]
+    return out
+
+
+_DEVICES_SCRIPT = r"""
+import json, os, sys, time
+sys.path.insert(0, sys.argv[1])
+import numpy as np, jax, jax.numpy as jnp, equinox as eqx
+from jax.sharding import Mesh, PartitionSpec
+import mole_jax
+from bench import stacked_models, median_time
+solver, rtol = sys.argv[2], float(sys.argv[3])
+sizes = [int(n) for n in sys.argv[4].split(",")]
+base = mole_jax.load_run(None).model
+ts = jnp.linspace(0.0, float(sys.argv[5]), int(sys.argv[6]))
+config = mole_jax.SolverConfig(solver=mole_jax.SOLVERS[solver](), rtol=rtol, atol=rtol * 1e-3)
+mesh = Mesh(np.array(jax.devices()), ("member",))
+rows = []
+for n in sizes:
+    models = stacked_models(base, np.linspace(80.0, 120.0, n))
+    dynamic, static = eqx.partition(models, eqx.is_array)
+    def members(d):
+        sol = jax.vmap(lambda m: mole_jax.solve(eqx.combine(m, static), ts, config))(d)
+        return eqx.partition(sol, eqx.is_array)[0]
+    # check_vma=False: the plan's scan starts from unvarying zeros.
+    run = jax.jit(jax.shard_map(members, mesh=mesh, in_specs=PartitionSpec("member"),
+                                out_specs=PartitionSpec("member"), check_vma=False))
+    dynamic = jax.device_put(dynamic, jax.sharding.NamedSharding(mesh, PartitionSpec("member")))
+    start = time.perf_counter()
+    sol = jax.block_until_ready(run(dynamic))
+    first = time.perf_counter() - start
+    timing = median_time(lambda: jax.block_until_ready(run(dynamic)), 3, 0)
+    rows.append({"batch": n, "first_call_s": first, "timing": timing,
+                 "runs_per_s": n / timing["median_s"],
+                 "all_ok": bool(np.all(np.asarray(sol.result) == 0)),
+                 "max_steps_member": int(np.max(sol.num_steps))})
+print(json.dumps({"devices": len(jax.devices()), "rows": rows}))
+"""
+
+
+def _batch_on_devices(solver: str, rtol: float, sizes) -> dict:
+    """The batched runs split over one XLA host device per core (a subprocess with
+    ``--xla_force_host_platform_device_count``), members sharded with ``shard_map``."""
+    cores = os.cpu_count() or 1
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={cores}"
+    ).strip()
+    duration = float(sr.Table2(sr.Params()).plan.duration)
+    args = [str(HERE), solver, repr(rtol), ",".join(map(str, sizes)), repr(duration), str(N_SAVE)]
+    proc = subprocess.run([sys.executable, "-c", _DEVICES_SCRIPT, *args], capture_output=True,
+                          text=True, env=env, timeout=1200)  # fmt: skip
+    if proc.returncode != 0:
+        return {"error": proc.stderr[-2000:]}
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    for row in out["rows"]:
+        print(f"  batch {row['batch']} on {out['devices']} devices: "
+              f"{row['runs_per_s']:.0f} runs/s", flush=True)  # fmt: skip
     return out
 
 
 def section_gradient(ctx: dict, quick: bool) -> dict:
     """Cost of one gradient of a calibration loss against one forward run."""
     ts = jnp.asarray(ctx["ts"])
-    solver_name, rtol = ctx.get("best_jax", ("kvaerno3", 1e-4))
+    solver_name, rtol = ctx.get("best_jax", ("rodas4p2", 1e-4))
     base = mole_jax.load_run(None).model
     reference = jnp.asarray(ctx["ref"][:, :2])
     params0 = {
@@ -520,7 +616,7 @@ print(json.dumps(out))
 
 def section_float32(ctx: dict, quick: bool) -> dict:
     """float64 against float32 (a subprocess with MOLE_JAX_ENABLE_X64=0)."""
-    solver_name, rtol = ctx.get("best_jax", ("kvaerno3", 1e-4))
+    solver_name, rtol = ctx.get("best_jax", ("rodas4p2", 1e-4))
     rtols = sorted({rtol, 1e-3, 1e-4, 1e-5}, reverse=True)
     if quick:
         rtols = [rtol]

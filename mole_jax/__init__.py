@@ -50,7 +50,7 @@ from ._outputs import (  # noqa: E402
     outputs,
     scales,
 )
-from ._plan import DLS_LENGTH, Plan, dls_from_radius, radius_from_dls  # noqa: E402
+from ._plan import DLS_LENGTH, Plan, PreparedPlan, dls_from_radius, radius_from_dls  # noqa: E402
 from ._regolith import (  # noqa: E402
     GRAVITY,
     AbstractProfile,
@@ -64,6 +64,16 @@ from ._regolith import (  # noqa: E402
     TensorProjection,
 )
 from ._robot import Robot  # noqa: E402
+from ._rosenbrock import (  # noqa: E402
+    AbstractLinearSolve,
+    AbstractRosenbrock,
+    DenseLU,
+    Rodas4P,
+    Rodas4P2,
+    RodasInterpolation,
+    Ros3,
+    SecondOrderBlocks,
+)
 from ._simulate import (  # noqa: E402
     DEFAULT_MAX_STEPS,
     SimulationError,
@@ -132,6 +142,15 @@ __all__ = [
     "solve",
     "SolverConfig",
     "SOLVERS",
+    "AbstractLinearSolve",
+    "AbstractRosenbrock",
+    "DenseLU",
+    "PreparedPlan",
+    "Rodas4P",
+    "Rodas4P2",
+    "RodasInterpolation",
+    "Ros3",
+    "SecondOrderBlocks",
     "STATE_NAMES",
     "Sweep",
     "sweep",

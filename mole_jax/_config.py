@@ -30,6 +30,7 @@ from ._regolith import (
     TabulatedProfile,
 )
 from ._robot import Robot
+from ._rosenbrock import Rodas4P, Rodas4P2, Ros3
 from ._simulate import DEFAULT_MAX_STEPS, SolverConfig, save_times
 
 
@@ -39,6 +40,9 @@ class ConfigError(ValueError):
 
 #: Solvers selectable by ``solver.method``. Implicit ones suit the stiff PD system.
 SOLVERS: dict[str, type[diffrax.AbstractSolver]] = {
+    "rodas4p2": Rodas4P2,
+    "rodas4p": Rodas4P,
+    "ros3": Ros3,
     "kvaerno3": diffrax.Kvaerno3,
     "kvaerno4": diffrax.Kvaerno4,
     "kvaerno5": diffrax.Kvaerno5,
@@ -47,7 +51,7 @@ SOLVERS: dict[str, type[diffrax.AbstractSolver]] = {
     "dopri5": diffrax.Dopri5,
     "dopri8": diffrax.Dopri8,
 }
-DEFAULT_SOLVER = "kvaerno3"
+DEFAULT_SOLVER = "rodas4p2"
 
 SOIL_MODELS = ("constant", "layered", "linear", "table")
 _SOIL_COMMON = ("model", "projection", "memory", "friction", "density", "k2_over_k1")

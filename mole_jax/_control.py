@@ -12,6 +12,10 @@ from ._plan import Plan
 from ._robot import Robot
 
 Actuation = Literal["independent", "lateral"]
+#: Which side of a jump time a driver's forces take there: ``"left"`` (the new segment
+#: from its start time on, as a user evaluating the plan expects) or ``"right"`` (the
+#: old segment up to and including the jump: what the solver needs, see `Plan.state`).
+Closed = Literal["left", "right"]
 
 #: Table 2 gains: axial, lateral (kg/s^2), torsional (kg m^2/s^2).
 TABLE2_KP = (1e3, 8e3, 1e4)
@@ -23,12 +27,21 @@ class AbstractDriver(eqx.Module):
     """What produces the actuator forces ``(P, F, M_act)`` at each instant."""
 
     @abc.abstractmethod
-    def forces(self, t: Array, z: StateVector, robot: Robot) -> tuple[Array, Array, Array]:
-        """Axial thrust ``P`` (N), lateral force ``F`` (N), torque ``M_act`` (N m)."""
+    def forces(
+        self, t: Array, z: StateVector, robot: Robot, closed: Closed = "left"
+    ) -> tuple[Array, Array, Array]:
+        """Axial thrust ``P`` (N), lateral force ``F`` (N), torque ``M_act`` (N m).
+
+        ``closed`` says which value the forces take exactly at a jump time."""
 
     def jump_times(self) -> Array | None:
         """Times where the forces change discontinuously (the solver steps onto them)."""
         return None
+
+    def prepare(self) -> "AbstractDriver":
+        """This driver with whatever is constant during a run precomputed (see
+        `Plan.prepare`); the same forces, cheaper to evaluate."""
+        return self
 
 
 class OpenLoop(AbstractDriver):
@@ -45,7 +58,8 @@ class OpenLoop(AbstractDriver):
     lateral: Array = eqx.field(converter=as_float, default=0.0)
     torque: Array = eqx.field(converter=as_float, default=0.0)
 
-    def forces(self, t, z, robot):
+    def forces(self, t, z, robot, closed="left"):
+        del closed
         return self.thrust, self.lateral, self.lateral * robot.lateral_arm + self.torque
 
 
@@ -86,21 +100,24 @@ class PDTracking(AbstractDriver):
             if is_concrete(value) and not bool(jnp.all(value >= 0)):
                 raise ValueError(f"control.{name} must be >= 0, got {value}")
 
-    def errors(self, t: Array, z: StateVector) -> tuple[Array, Array]:
+    def errors(self, t: Array, z: StateVector, closed: Closed = "left") -> tuple[Array, Array]:
         """Body-axis tracking errors ``e`` and ``edot``, each shape ``(3,)``."""
-        q_d, qdot_d = self.plan.state(t)
+        q_d, qdot_d = self.plan.state(t, closed)
         x, y, th, vx, vy, om = z[0], z[1], z[2], z[3], z[4], z[5]
         ex, ey = rotate_to_body(th, q_d[0] - x, q_d[1] - y)
         evx, evy = rotate_to_body(th, qdot_d[0] - vx, qdot_d[1] - vy)
         return jnp.stack([ex, ey, q_d[2] - th]), jnp.stack([evx, evy, qdot_d[2] - om])
 
-    def forces(self, t, z, robot):
-        e, edot = self.errors(t, z)
+    def forces(self, t, z, robot, closed="left"):
+        e, edot = self.errors(t, z, closed)
         q = self.kp * e + self.kd * edot
         if self.actuation == "independent":
             return q[0], q[1], q[2]
         lateral = q[1] + q[2] / robot.lateral_arm
         return q[0], lateral, lateral * robot.lateral_arm
+
+    def prepare(self):
+        return eqx.tree_at(lambda d: d.plan, self, self.plan.prepare())
 
     def jump_times(self):
         """The plan's segment changes and its end, where ``qdot_d`` jumps."""

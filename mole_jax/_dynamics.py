@@ -72,6 +72,11 @@ class Model(eqx.Module):
         """``k_f = mu rho g pi R L_B``, N/m (Eq. 9)."""
         return self.regolith.friction_stiffness(self.robot.radius, self.robot.length)
 
+    def prepare(self) -> "Model":
+        """The same model with the plan's per-segment data precomputed
+        (`AbstractDriver.prepare`): `mole_jax.solve` integrates this one."""
+        return eqx.tree_at(lambda m: m.driver, self, self.driver.prepare())
+
     def initial_state(self) -> StateVector:
         """At rest at depth 0, vertical, soil unloaded."""
         return jnp.zeros(N_STATE, dtype=self.robot.mass.dtype)
@@ -96,7 +101,7 @@ class Model(eqx.Module):
         robot, damp = self.robot, self.damping
         x, th, vx, vy, om = z[0], z[2], z[3], z[4], z[5]
         vbx, vby = rotate_to_body(th, vx, vy)
-        p, f, m_act = self.driver.forces(t, z, robot)
+        p, f, m_act = self.driver.forces(t, z, robot, closed="right")
         nx, ny, nth = self.soil_reaction(z)
         fbx = p - nx - damp.cx * vbx
         fby = f - ny - damp.cy * vby

@@ -158,24 +158,35 @@ class Plan(eqx.Module):
         """``s(t) = V_s t``, held at the path's end, m."""
         return jnp.clip(self.speed * t, 0.0, self.length)
 
-    def state(self, t: Array) -> tuple[Array, Array]:
+    def state(self, t: Array, closed: str = "left") -> tuple[Array, Array]:
         """The planned state ``q_d(t)`` and rate ``qdot_d(t)``, each ``(x, y, theta)``.
 
         The segment is chosen by comparing ``t`` with `segment_times` (not ``V_s t`` with
         the breakpoints), so the rate jumps exactly at the times the solver is told about.
+        ``closed`` is the rate's value exactly at a jump time ``J``: ``"left"`` (default)
+        takes segments as ``[start, end)`` (the new segment at ``J``, and at rest from the
+        plan's end), ``"right"`` as ``(start, end]`` (the old one, still moving at the
+        end). The dynamics use ``"right"``: diffrax ends the step before a jump at the
+        float just below ``J`` and starts the next at the float just above it, and a stage
+        time ``t0 + c h`` with ``c = 1`` can round onto ``J`` itself, where the step must
+        still see its own segment.
         """
-        starts = jnp.concatenate([jnp.zeros(1, self.lengths.dtype), self.segment_times])
-        n = self.lengths.shape[0]
-        index = jnp.clip(jnp.sum(t >= starts) - 1, 0, n - 1)
-        moving = (t >= 0) & (t < self.duration)
-        local = jnp.clip(self.speed * (t - starts[index]), 0.0, self.lengths[index])
+        return self.prepare().state(t, closed)
+
+    def prepare(self) -> "PreparedPlan":
+        """The plan with each segment's start time and start point computed once (a
+        `PreparedPlan`): what a solve evaluates at every step."""
         x0, y0, th0 = self._starts()
-        kappa = self.curvatures[index]
-        x, y, th = _advance(x0[index], y0[index], th0[index], kappa, local)
-        v = jnp.where(moving, self.speed, 0.0)
-        q = jnp.stack([x, y, th])
-        qdot = jnp.stack([v * jnp.cos(th), v * jnp.sin(th), v * kappa])
-        return q, qdot
+        return PreparedPlan(
+            starts=jnp.concatenate([jnp.zeros(1, self.lengths.dtype), self.segment_times]),
+            x0=x0,
+            y0=y0,
+            th0=th0,
+            lengths=self.lengths,
+            curvatures=self.curvatures,
+            speed=self.speed,
+            duration=self.duration,
+        )
 
     def nearest(self, x: Array, y: Array) -> tuple[Array, Array, Array]:
         """The path point nearest to ``(x, y)``: ``(s*, distance, theta_p(s*))``.
@@ -192,6 +203,41 @@ class Plan(eqx.Module):
         best = jnp.argmin(dist2)
         s_star = self.breakpoints[best] + sigma[best]
         return s_star, jnp.sqrt(dist2[best]), pth[best]
+
+
+class PreparedPlan(eqx.Module):
+    """A `Plan` with per-segment start times ``starts`` (s) and start points ``x0, y0, th0``
+    (m, m, rad) precomputed, so that `state` costs one segment lookup and one exact arc
+    evaluation. Built by `Plan.prepare` at the start of each solve (it is derived data:
+    build it again after changing the plan)."""
+
+    starts: Array
+    x0: Array
+    y0: Array
+    th0: Array
+    lengths: Array
+    curvatures: Array
+    speed: Array
+    duration: Array
+
+    def state(self, t: Array, closed: str = "left") -> tuple[Array, Array]:
+        """As `Plan.state`."""
+        if closed not in ("left", "right"):
+            raise ValueError(f"closed must be 'left' or 'right', got {closed!r}")
+        n = self.lengths.shape[0]
+        if closed == "left":
+            index = jnp.clip(jnp.sum(t >= self.starts) - 1, 0, n - 1)
+            moving = (t >= 0) & (t < self.duration)
+        else:
+            index = jnp.clip(jnp.sum(t > self.starts) - 1, 0, n - 1)
+            moving = (t >= 0) & (t <= self.duration)
+        local = jnp.clip(self.speed * (t - self.starts[index]), 0.0, self.lengths[index])
+        kappa = self.curvatures[index]
+        x, y, th = _advance(self.x0[index], self.y0[index], self.th0[index], kappa, local)
+        v = jnp.where(moving, self.speed, 0.0)
+        q = jnp.stack([x, y, th])
+        qdot = jnp.stack([v * jnp.cos(th), v * jnp.sin(th), v * kappa])
+        return q, qdot
 
 
 def _advance(x, y, th, kappa, s):

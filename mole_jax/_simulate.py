@@ -9,6 +9,7 @@ import numpy as np
 
 from ._custom_types import Array, Times
 from ._dynamics import Model
+from ._rosenbrock import Rodas4P2
 
 #: Default step budget. Table 2 (5,000 s) takes about a thousand steps with the default
 #: solver; the budget leaves room for stiffer soils and tighter tolerances without
@@ -66,13 +67,18 @@ class SolverConfig:
     ``rtol``/``atol`` are passed as data (a new tolerance does not recompile); the
     solver, step budget and adjoint are structure.
 
-    The default solver is ``Kvaerno3`` (an L-stable ESDIRK): the Table 2 PD system has an
-    eigenvalue near -6e4 1/s against runs of thousands of seconds (MODEL.md section 5), so
-    explicit solvers would need ~1e8 steps. ``Kvaerno5`` and ``ImplicitEuler`` work too;
-    explicit solvers (``Tsit5``, ``Dopri5``) are accepted for non-stiff open-loop runs.
+    The default solver is `Rodas4P2`, a stiffly accurate, L-stable Rosenbrock method of
+    order 4 with the model's block-structured linear solve (`SecondOrderBlocks`): the
+    Table 2 PD system has an eigenvalue near -6e4 1/s against runs of thousands of seconds
+    (MODEL.md section 5), so explicit solvers would need ~1e8 steps, and it is nearly
+    linear, so one exact Jacobian per step and no Newton iterations do better than an
+    ESDIRK (benchmarks/RESULTS.md: 214 against 312 steps for `diffrax.Kvaerno3` at the
+    default tolerances, and 3-4 times cheaper steps). `Rodas4P`, `Ros3`, diffrax's
+    ``Kvaerno3/4/5`` and ``ImplicitEuler`` work too; explicit solvers (``Tsit5``,
+    ``Dopri5``) are accepted for non-stiff open-loop runs.
     """
 
-    solver: diffrax.AbstractSolver = dataclasses.field(default_factory=diffrax.Kvaerno3)
+    solver: diffrax.AbstractSolver = dataclasses.field(default_factory=Rodas4P2)
     rtol: float = 1e-6
     atol: float = 1e-9
     max_steps: int = DEFAULT_MAX_STEPS
@@ -92,29 +98,24 @@ def _solve(
 ) -> Solution:
     """Traceable core: integrate from t = 0 and save at ``ts``."""
     t1 = ts[-1]
-    # Discontinuities (the plan's segment changes, its end) are bracketed by a margin of
-    # JUMP_ULPS ulps, and the vector field never sees a time past t1 (1 - margin): see
-    # `_jump_margin`. This takes the Table 2 run from 490 to 294 steps at rtol 1e-6
-    # (236 -> 92 at rtol 1e-4, 74 -> 49 at 1e-2), with the same or smaller errors.
-    margin = _jump_margin(ts.dtype)
-    t_last = t1 * (1 - margin)
+    prepared = model.prepare()
 
     def vector_field(t, z, args):
-        return model.vector_field(jnp.minimum(t, t_last), z, args)
+        # A stage time t0 + c h with c = 1 can round one ulp past t1.
+        return prepared.vector_field(jnp.minimum(t, t1), z, args)
 
     term = diffrax.ODETerm(vector_field)
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
     jumps = model.driver.jump_times()
     if jumps is not None:
-        # A jump at or before t0, or in the last margin before t1, is no jump for this run.
-        inside = (jumps > 0) & (jumps * (1 + margin) < t_last)
-        far = 2 * t1 + 1
-        jumps = jnp.concatenate(
-            [
-                jnp.where(inside, jumps * (1 - margin), far),
-                jnp.where(inside, jumps * (1 + margin), far),
-            ]
-        )
+        # The solver steps to the float below each jump J and restarts from the float
+        # above it; the dynamics take the plan as (start, end] segments (`Plan.state`,
+        # closed="right"), so every stage of the step before J, even one that rounds onto
+        # J, sees the old segment and the step after it the new one. (Without this, a
+        # step that sees the jump is rejected and the solver creeps up to it in ~30
+        # shrinking steps.) A jump at or before t0, or at or after t1, is no jump here.
+        inside = (jumps > 0) & (jumps < t1)
+        jumps = jnp.where(inside, jumps, 2 * t1 + 1)
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
     y0 = model.initial_state()
     y0 = _check_model(model, y0)
@@ -142,26 +143,6 @@ def _solve(
         num_accepted_steps=stats["num_accepted_steps"],
         num_rejected_steps=stats["num_rejected_steps"],
     )
-
-
-#: Half-width, in units of the float type's eps (relative), of the bracket around each jump.
-JUMP_ULPS = 16
-
-
-def _jump_margin(dtype) -> float:
-    """Relative margin around a jump time ``J``: the solver steps to ``J (1 - margin)`` and
-    on from ``J (1 + margin)`` (a step of ~1e-11 s in float64 crosses the jump itself).
-
-    diffrax's `ClipStepSizeController` steps to ``prevbefore(J)`` and resumes at
-    ``nextafter(J)``, but a stage time ``t0 + c (t1 - t0)`` (``c = 1``) can round up onto
-    ``J`` itself, and in a run that ends with the plan the last stage lands on ``t1``,
-    where the plan has stopped. Either way the step sees the jump, is rejected, and the
-    solver creeps up to it in ~30 shrinking steps (Zeno-like). A bracket wider than the
-    rounding keeps every stage on one side of the jump. Solvers with stages beyond the step
-    end (``Kvaerno4``, ``Kvaerno5``: ``c = 1.15, 1.23``) still see jumps inside a step:
-    ``Kvaerno3`` (all ``c <= 1``) is the default.
-    """
-    return float(JUMP_ULPS * jnp.finfo(dtype).eps)
 
 
 def _check_model(model: Model, y0: Array) -> Array:

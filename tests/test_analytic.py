@@ -80,25 +80,37 @@ def test_convergence_with_tolerance():
     assert errors[-1] < 1e-9
 
 
-def test_order_of_default_solver():
-    """Kvaerno3 with constant steps on the model's vector field converges at order 3
-    against the exact solution (diffrax's test_ode_order pattern)."""
+@pytest.mark.parametrize(
+    "name,steps,order",
+    [
+        ("rodas4p2", [0.2, 0.1, 0.05, 0.025], 4),  # the default
+        ("rodas4p", [0.2, 0.1, 0.05, 0.025], 4),
+        ("ros3", [0.1, 0.05, 0.025, 0.0125], 3),
+        ("kvaerno3", [0.05, 0.025, 0.0125, 0.00625], 3),
+    ],
+)
+def test_order_of_solvers(name, steps, order):
+    """With constant steps on the model's vector field, each solver converges at its
+    order against the exact solution (diffrax's test_ode_order pattern)."""
     cfg = penetration(thrust_bar=5.0, duration=4.0, cx=3.0)
     model = cfg.model
     exact = axial_exact(cfg, [4.0])[0]
-    errors, steps = [], [0.05, 0.025, 0.0125, 0.00625]
-    # The system is linear: Newton converges in one iteration, so the root finder's
-    # tolerance does not pollute the truncation error being measured.
-    newton = optx.Newton(rtol=1e-12, atol=1e-12, norm=optx.max_norm)
-    solver = diffrax.Kvaerno3(root_finder=newton)
+    if name == "kvaerno3":
+        # The system is linear: Newton converges in one iteration, so the root finder's
+        # tolerance does not pollute the truncation error being measured.
+        newton = optx.Newton(rtol=1e-12, atol=1e-12, norm=optx.max_norm)
+        solver = diffrax.Kvaerno3(root_finder=newton)
+    else:
+        solver = mj.SOLVERS[name]()
+    errors = []
     for dt in steps:
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(model.vector_field), solver, 0.0, 4.0, dt,
             model.initial_state(), max_steps=1000,
         )  # fmt: skip
         errors.append(abs(float(sol.ys[-1, 0]) - exact[0]))
-    order = np.polyfit(np.log(steps), np.log(errors), 1)[0]
-    assert 2.8 < order < 3.3, (order, errors)
+    measured = np.polyfit(np.log(steps), np.log(errors), 1)[0]
+    assert order - 0.25 < measured < order + 0.4, (measured, errors)
 
 
 def _torque_run(memory="incremental", projection="paper", torque_bar=0.5, duration=3000.0):

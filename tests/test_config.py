@@ -50,7 +50,7 @@ BAD = [
     ({"control": {"actuation": "pads"}}, r"control\.actuation must be one of"),
     ({"drive": {"duration": 0.0}}, r"drive\.duration must be > 0"),
     ({"drive": {"thrust": 1.0, "thrust_bar": 1.0}}, r"drive\.thrust or drive\.thrust_bar"),
-    ({"solver": {"method": "euler"}}, r"solver\.method must be one of 'kvaerno3'"),
+    ({"solver": {"method": "euler"}}, r"solver\.method must be one of 'rodas4p2'"),
     ({"solver": {"max_steps": 1.5}}, r"solver\.max_steps must be a positive integer"),
     ({"damping": {"cx": -1.0}}, r"damping\.cx must be >= 0"),
     ({"robot": []}, r"\[robot\] must be a table"),

@@ -19,7 +19,9 @@ RAW = {
         "speed": 0.01,
     },  # fmt: skip
 }
-SOLVER = mj.SolverConfig(rtol=1e-10, atol=1e-12, max_steps=20_000)
+# rtol 1e-8: at rtol <= 1e-9 Rodas4P2's discretised gradient loses accuracy in the arc (README,
+# "Model decisions"); at 1e-8 it agrees with finite differences to 3e-7.
+SOLVER = mj.SolverConfig(rtol=1e-8, atol=1e-10, max_steps=20_000)
 
 
 @pytest.fixture(scope="module")

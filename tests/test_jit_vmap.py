@@ -57,18 +57,27 @@ def test_traced_solve_traces_once():
 
 
 def test_vmap_equals_loop():
+    """Batched runs equal single runs. Not bit for bit: XLA fuses (and rounds) batched
+    and unbatched arithmetic differently, and a rounding-level change can flip one
+    accept/reject decision of the step-size controller, after which the two runs differ
+    by the solver's own error. So: to 1e-7 of each state's range at rtol 1e-9 (a member
+    mixed up with another differs by O(1))."""
     models = [_variant(i).model for i in range(4)]
     ts = jnp.linspace(0.0, 250.0, N_SAVE)
+    config = mj.SolverConfig(rtol=1e-9, atol=1e-12)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *models)
-    batched = eqx.filter_jit(eqx.filter_vmap(mj.solve, in_axes=(0, None)))(stacked, ts)
+    batched = eqx.filter_jit(eqx.filter_vmap(mj.solve, in_axes=(0, None, None)))(
+        stacked, ts, config
+    )
     outs = eqx.filter_vmap(mj.outputs)(stacked, batched)
     for i, model in enumerate(models):
-        single = mj.simulate(model, ts)
-        np.testing.assert_allclose(np.asarray(batched.ys[i]), np.asarray(single.ys), rtol=1e-9,
-                                   atol=1e-12)  # fmt: skip
-        ref = mj.outputs(model, single)
-        np.testing.assert_allclose(np.asarray(outs["Rc_over_R"][i]), np.asarray(ref["Rc_over_R"]),
-                                   rtol=1e-9)  # fmt: skip
+        single = mj.simulate(model, ts, config)
+        ys = np.asarray(single.ys)
+        scale = np.maximum(np.ptp(ys, axis=0), 1e-12)
+        diff = np.max(np.abs(np.asarray(batched.ys[i]) - ys), axis=0)
+        assert np.all(diff <= 1e-7 * scale), (i, diff / scale)
+        ref = np.asarray(mj.outputs(model, single)["Rc_over_R"])
+        np.testing.assert_allclose(np.asarray(outs["Rc_over_R"][i]), ref, rtol=1e-7)
     assert bool(jnp.all(batched.ok))
 
 

@@ -1,0 +1,519 @@
+"""Rosenbrock (linearly implicit) Runge-Kutta solvers for diffrax.
+
+The Table 2 tracking system is stiff (an eigenvalue near -6e4 1/s) and nearly linear
+(MODEL.md section 5). An ESDIRK such as `diffrax.Kvaerno3` solves a nonlinear system per
+stage by Newton iterations; a Rosenbrock method instead takes one exact Jacobian per step,
+factorises ``W = I/(h gamma) - J`` once, and does one linear solve per stage: no
+iterations, no convergence tests, a fixed, short sequence of operations. On this model that
+is what bounds the cost of a step on a CPU (see ``benchmarks/RESULTS.md``).
+
+One step (Hairer & Wanner, *Solving ODEs II*, section IV.7, in the form of the KPP
+library, Sandu et al. 1997), for ``dy/dt = f(t, y)``:
+
+    W U_i = f(t0 + alpha_i h, y0 + sum_{j<i} a_ij U_j) + sum_{j<i} (c_ij / h) U_j
+            + h gamma_i df/dt(t0, y0)
+    y1 = y0 + sum_i m_i U_i,       error estimate  sum_i e_i U_i
+
+with ``J = df/dy`` and ``df/dt`` at ``(t0, y0)``, both by forward-mode autodiff of the
+vector field, so the method is exact-Jacobian (order conditions of true Rosenbrock
+methods, not W-methods) and stays differentiable end to end.
+
+Dense output is the cubic Hermite interpolant through ``y0``, ``y1`` and the slopes
+``f(t0, y0)``, ``f(t1, y1)`` (one extra evaluation per step).
+"""
+
+import abc
+import dataclasses
+from collections.abc import Callable
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class RosenbrockTableau:
+    """Coefficients of an ``s``-stage Rosenbrock method (KPP convention).
+
+    ``a`` and ``c`` are strictly lower triangular ``(s, s)``; ``m`` the solution weights;
+    ``e`` the error-estimate weights; ``alpha`` the stage times; ``gamma`` the row sums
+    ``gamma_i`` of the method's ``Gamma`` matrix (``gamma[0]`` is its diagonal);
+    ``new_f[i]`` whether stage ``i`` evaluates ``f`` anew (else it reuses stage ``i-1``'s).
+    """
+
+    a: np.ndarray
+    c: np.ndarray
+    m: np.ndarray
+    e: np.ndarray
+    alpha: np.ndarray
+    gamma: np.ndarray
+    new_f: tuple[bool, ...]
+    order: int
+    error_order: int
+    #: Rows of the dense-output matrix (Hairer & Wanner's ``d_ij``), or None for the cubic
+    #: Hermite interpolant (one extra evaluation of ``f`` per step).
+    dense: np.ndarray | None = None
+
+    @property
+    def stages(self) -> int:
+        return len(self.m)
+
+
+def _lower(values, s):
+    """KPP's row-wise packed strictly-lower-triangular storage to an ``(s, s)`` array."""
+    out = np.zeros((s, s))
+    k = 0
+    for i in range(1, s):
+        for j in range(i):
+            out[i, j] = values[k]
+            k += 1
+    return out
+
+
+# Sandu et al. (1997), Atmos. Environ. 31, 3459: L-stable, order 3 with an embedded
+# order-2 estimate, 3 stages and 2 evaluations of f.
+_ROS3 = RosenbrockTableau(
+    a=_lower([1.0, 1.0, 0.0], 3),
+    c=_lower(
+        [
+            -0.10156171083877702091975600115545e01,
+            0.40759956452537699824805835358067e01,
+            0.92076794298330791242156818474003e01,
+        ],
+        3,
+    ),
+    m=np.array(
+        [
+            1.0,
+            0.61697947043828245592553615689730e01,
+            -0.42772256543218573326238373806514,
+        ]
+    ),
+    e=np.array(
+        [
+            0.5,
+            -0.29079558716805469821718236208017e01,
+            0.22354069897811569627360909276199,
+        ]
+    ),
+    alpha=np.array([0.0, 0.43586652150845899941601945119356, 0.43586652150845899941601945119356]),
+    gamma=np.array(
+        [
+            0.43586652150845899941601945119356,
+            0.24291996454816804366592249683314,
+            0.21851380027664058511513169485832e01,
+        ]
+    ),
+    new_f=(True, True, False),
+    order=3,
+    error_order=3,
+)
+
+
+def _rodas4_family(a5, c, c234, d, h):
+    """A 6-stage stiffly accurate Rodas4-type tableau from Hairer & Wanner's coefficients.
+
+    ``a5`` are ``a_51..a_54`` (the last two stages restart from stage 5's state),
+    ``c`` the 15 packed ``C_ij``, ``c234`` the stage times ``c_2..c_4``, ``d`` the
+    ``gamma_1..gamma_4`` row sums and ``h`` the two dense-output rows.
+    """
+    a21, a31, a32, a41, a42, a43 = a5[:6]
+    a51, a52, a53, a54 = a5[6:]
+    a = _lower([a21, a31, a32, a41, a42, a43, a51, a52, a53, a54, a51, a52, a53, a54, 1.0], 6)
+    return RosenbrockTableau(
+        a=a,
+        c=_lower(c, 6),
+        m=np.array([a51, a52, a53, a54, 1.0, 1.0]),
+        e=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+        alpha=np.array([0.0, *c234, 1.0, 1.0]),
+        gamma=np.array([*d, 0.0, 0.0]),
+        new_f=(True,) * 6,
+        order=4,
+        error_order=4,
+        dense=np.array([list(h[0]) + [0.0], list(h[1]) + [0.0]]),
+    )
+
+
+# Steinebach (1995), Rodas4P as in Hairer & Wanner's RODAS with the coefficients that
+# avoid order reduction on Prothero-Robinson problems (OrdinaryDiffEq.jl's tableau).
+_RODAS4P = _rodas4_family(
+    a5=[
+        3.0,
+        1.831036793486759,
+        0.4955183967433795,
+        2.304376582692669,
+        -0.05249275245743001,
+        -1.176798761832782,
+        -7.170454962423024,
+        -4.741636671481785,
+        -16.31002631330971,
+        -1.062004044111401,
+    ],
+    c=[
+        -12.0,
+        -8.791795173947035,
+        -2.207865586973518,
+        10.81793056857153,
+        6.780270611428266,
+        19.53485944642410,
+        34.19095006749676,
+        15.49671153725963,
+        54.74760875964130,
+        14.16005392148534,
+        34.62605830930532,
+        15.30084976114473,
+        56.99955578662667,
+        18.40807009793095,
+        -5.714285714285717,
+    ],
+    c234=[0.75, 0.21, 0.63],
+    d=[0.25, -0.5, -0.0235040000000000, -0.0362000000000000],
+    h=[
+        [25.09876703708589, 11.62013104361867, 28.49148307714626, -5.664021568594133, 0.0],
+        [
+            1.638054557396973,
+            -0.7373619806678748,
+            8.477918219238990,
+            15.99253148779520,
+            -1.882352941176471,
+        ],
+    ],
+)
+
+
+# Steinebach (2020), Rodas4P2: Rodas4P's structure with coefficients that also keep order
+# on index-1 problems with a stiff driven mode (OrdinaryDiffEq.jl's tableau).
+_RODAS4P2 = _rodas4_family(
+    a5=[
+        3.000000000000000,
+        0.906377755268814,
+        -0.189707390391685,
+        3.758617027739064,
+        1.161741776019525,
+        -0.849258085312803,
+        7.089566927282776,
+        4.573591406461604,
+        -8.423496976860259,
+        -0.959280113459775,
+    ],
+    c=[
+        -12.00000000000000,
+        -6.354581592719008,
+        0.338972550544623,
+        -8.575016317114033,
+        -7.606483992117508,
+        12.224997650124820,
+        -5.888975457523102,
+        -8.157396617841821,
+        24.805546872612922,
+        12.790401512796979,
+        -4.408651676063871,
+        -6.692003137674639,
+        24.625568527593117,
+        16.627521966636085,
+        -5.714285714285718,
+    ],
+    c234=[0.750000000000000, 0.321448134013046, 0.519745732277726],
+    d=[0.250000000000000, -0.500000000000000, -0.189532918363016, 0.085612108792769],
+    h=[
+        [
+            -5.323528268423303,
+            -10.042123754867493,
+            17.175254928256965,
+            -5.079931171878093,
+            -0.016185991706112,
+        ],
+        [
+            6.984505741529879,
+            6.914061169603662,
+            -0.849178943070653,
+            18.104410789349338,
+            -3.516963011559032,
+        ],
+    ],
+)
+
+
+class RodasInterpolation(diffrax.AbstractLocalInterpolation):
+    """Rodas dense output on ``[t0, t1]``: with ``s = (t - t0)/(t1 - t0)``,
+    ``y(s) = (1 - s) y0 + s (y1 + (1 - s) (q1 + s q2))`` (Hairer & Wanner IV.7)."""
+
+    t0: diffrax._custom_types.RealScalarLike
+    t1: diffrax._custom_types.RealScalarLike
+    y0: jax.Array
+    y1: jax.Array
+    q: jax.Array
+
+    def evaluate(self, t0, t1=None, left=True):
+        del left
+        if t1 is not None:
+            return self.evaluate(t1) - self.evaluate(t0)
+        s = (t0 - self.t0) / (self.t1 - self.t0)
+        inner = self.q[-1]
+        for row in range(self.q.shape[0] - 2, -1, -1):
+            inner = self.q[row] + s * inner
+        return (1 - s) * self.y0 + s * (self.y1 + (1 - s) * inner)
+
+
+class AbstractLinearSolve(eqx.Module):
+    """How a Rosenbrock step solves ``W u = r`` with ``W = c I - J``, ``c = 1/(h gamma)``.
+
+    ``columns(n)`` is how many leading columns of ``J`` the method needs (the rest are
+    known to be zero and are not computed); ``factor`` prepares ``W`` once per step and
+    ``solve`` is called once per stage.
+    """
+
+    @abc.abstractmethod
+    def columns(self, n: int) -> int:
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def factor(self, jac: jax.Array, c: jax.Array):
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def solve(self, factors, rhs: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+
+class DenseLU(AbstractLinearSolve):
+    """Any 1-D state: LU with partial pivoting of the full ``W`` (LAPACK ``getrf``)."""
+
+    def columns(self, n):
+        return n
+
+    def factor(self, jac, c):
+        n = jac.shape[0]
+        return jsl.lu_factor(c * jnp.eye(n, dtype=jac.dtype) - jac)
+
+    def solve(self, factors, rhs):
+        return jsl.lu_solve(factors, rhs)
+
+
+def _matvec(m, x):
+    # Elementwise multiply and reduce (fusable) rather than a dot: these matrices are 3x3,
+    # and under vmap a batched dot of tiny matrices is the slower op on the CPU.
+    return jnp.sum(m * x[..., None, :], axis=-1)
+
+
+def _inverse3(s):
+    """Explicit inverse (adjugate / determinant) of a 3x3 matrix: elementwise ops only."""
+    a, b, c = s[0, 0], s[0, 1], s[0, 2]
+    d, e, f = s[1, 0], s[1, 1], s[1, 2]
+    g, h, i = s[2, 0], s[2, 1], s[2, 2]
+    co00, co01, co02 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * co00 + b * co01 + c * co02
+    adj = jnp.stack(
+        [
+            jnp.stack([co00, c * h - b * i, b * f - c * e]),
+            jnp.stack([co01, a * i - c * g, c * d - a * f]),
+            jnp.stack([co02, b * g - a * h, a * e - b * d]),
+        ]
+    )
+    return adj / det
+
+
+class SecondOrderBlocks(AbstractLinearSolve):
+    """The structure of a mechanical system with memory and quadratures.
+
+    The state is ``y = (q, v, m, e)`` with ``n_q`` positions ``q``, as many velocities
+    ``v``, ``n_m`` memory states ``m`` and ``n_e`` quadratures ``e``, where
+    ``dq/dt = v`` exactly, ``dm/dt`` does not depend on ``m`` or ``e`` and nothing depends
+    on ``e``. Then ``W u = r`` reduces, by eliminating ``q``, ``m`` and ``e``, to one
+    ``n_q x n_q`` system for the velocity increments,
+
+        (c I - J_vv - J_vq / c - J_vm A / c) u_v
+            = r_v + J_vq r_q / c + J_vm (r_m + J_mq r_q / c) / c,
+        A = J_mq / c + J_mv,
+
+    followed by ``u_q = (r_q + u_v) / c``, ``u_m = (r_m + J_mq u_q + J_mv u_v) / c`` and
+    ``u_e = (r_e + J_eq u_q + J_ev u_v + J_em u_m) / c``. For mole_jax's 11-component
+    state (``n_q = 3``, ``n_m = 3``, ``n_e = 2``) the 3x3 system is inverted explicitly:
+    no pivoting, no LAPACK call, only elementwise operations, which vectorise across a
+    batch. `Model`'s Jacobian has this structure for every driver, regolith and memory
+    (tested).
+    """
+
+    n_q: int = eqx.field(static=True, default=3)
+    n_m: int = eqx.field(static=True, default=3)
+    n_e: int = eqx.field(static=True, default=2)
+
+    def __check_init__(self):
+        if self.n_q != 3:
+            raise ValueError("SecondOrderBlocks supports n_q = 3 (x, y, theta)")
+
+    def _slices(self):
+        nq, nm = self.n_q, self.n_m
+        return slice(0, nq), slice(nq, 2 * nq), slice(2 * nq, 2 * nq + nm), slice(2 * nq + nm, None)
+
+    def columns(self, n):
+        if n != 2 * self.n_q + self.n_m + self.n_e:
+            raise ValueError(
+                f"SecondOrderBlocks(n_q={self.n_q}, n_m={self.n_m}, n_e={self.n_e}) "
+                f"does not fit a state of size {n}: pass linear_solve=DenseLU() to "
+                "integrate a system other than mole_jax.Model"
+            )
+        return n - self.n_e
+
+    def factor(self, jac, c):
+        q, v, m, e = self._slices()
+        j_vq, j_vv, j_vm = jac[v, q], jac[v, v], jac[v, m]
+        j_mq, j_mv = jac[m, q], jac[m, v]
+        a = j_mq / c + j_mv
+        s = (
+            c * jnp.eye(self.n_q, dtype=jac.dtype)
+            - j_vv
+            - j_vq / c
+            - jnp.sum(j_vm[:, :, None] * a[None, :, :], axis=1) / c
+        )
+        return c, jac, _inverse3(s)
+
+    def solve(self, factors, rhs):
+        c, jac, s_inv = factors
+        q, v, m, e = self._slices()
+        r_q, r_v, r_m, r_e = rhs[q], rhs[v], rhs[m], rhs[e]
+        j_mq = jac[m, q]
+        b = r_v + _matvec(jac[v, q], r_q) / c + _matvec(jac[v, m], r_m + _matvec(j_mq, r_q) / c) / c
+        u_v = _matvec(s_inv, b)
+        u_q = (r_q + u_v) / c
+        u_m = (r_m + _matvec(j_mq, u_q) + _matvec(jac[m, v], u_v)) / c
+        u_e = (
+            r_e + _matvec(jac[e, q], u_q) + _matvec(jac[e, v], u_v) + _matvec(jac[e, m], u_m)
+        ) / c
+        return jnp.concatenate([u_q, u_v, u_m, u_e])
+
+
+class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
+    """A Rosenbrock method for a ``diffrax.ODETerm`` on a 1-D array state.
+
+    Each step: one linearisation of ``f`` at ``(t0, y0)`` (``jax.linearize``: ``f(t0, y0)``,
+    the needed columns of ``df/dy`` and ``df/dt``), one factorisation of
+    ``W = I/(h gamma) - J`` by `linear_solve`, one solve per stage, and the stages'
+    evaluations of ``f``. No nonlinear iterations: the step always "converges", and a
+    non-finite or inaccurate step is rejected by the step-size controller.
+
+    **Arguments:**
+
+    - `linear_solve`: how ``W u = r`` is solved. The default, `SecondOrderBlocks`, uses
+      the structure of `mole_jax.Model`'s 11-component state (a 3x3 system per stage);
+      pass `DenseLU()` to integrate any other ODE.
+    """
+
+    linear_solve: AbstractLinearSolve = SecondOrderBlocks()
+
+    tableau: ClassVar[RosenbrockTableau]
+    term_structure: ClassVar = diffrax.ODETerm
+    interpolation_cls: ClassVar[Callable[..., diffrax.ThirdOrderHermitePolynomialInterpolation]] = (
+        diffrax.ThirdOrderHermitePolynomialInterpolation
+    )
+
+    def order(self, terms):
+        del terms
+        return self.tableau.order
+
+    def error_order(self, terms):
+        del terms
+        return self.tableau.error_order
+
+    def init(self, terms, t0, t1, y0, args):
+        del terms, t0, t1, args
+        if not (isinstance(y0, jax.Array | np.ndarray) and jnp.ndim(y0) == 1):
+            raise ValueError(f"{type(self).__name__} needs a 1-D array state")
+        self.linear_solve.columns(y0.shape[0])  # raises if the structure does not fit
+        return None
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        tab = self.tableau
+        h = t1 - t0
+        n = y0.shape[0]
+
+        def f(t, y):
+            return terms.vf(t, y, args)
+
+        # One linearisation in (t, y), pushed along the needed columns of df/dy (the
+        # t-tangent left unbatched, so what depends on t alone, the plan, is not
+        # differentiated k times) and once along t for df/dt.
+        k = self.linear_solve.columns(n)
+        t0 = jnp.asarray(t0, y0.dtype)
+        f0, f_lin = jax.linearize(f, t0, y0)
+        zero_t = jnp.zeros((), y0.dtype)
+        dfdy = jax.vmap(lambda v: f_lin(zero_t, v), out_axes=1)(jnp.eye(k, n, dtype=y0.dtype))
+        dfdt = f_lin(jnp.ones((), y0.dtype), jnp.zeros_like(y0))
+        factors = self.linear_solve.factor(dfdy, 1 / (h * float(tab.gamma[0])))
+
+        us = []
+        fi = f0
+        for i in range(tab.stages):
+            if i > 0 and tab.new_f[i]:
+                yi = y0
+                for j in range(i):
+                    if tab.a[i, j] != 0:
+                        yi = yi + float(tab.a[i, j]) * us[j]
+                fi = f(t0 + float(tab.alpha[i]) * h, yi)
+            rhs = fi
+            for j in range(i):
+                if tab.c[i, j] != 0:
+                    rhs = rhs + (float(tab.c[i, j]) / h) * us[j]
+            if tab.gamma[i] != 0:
+                rhs = rhs + (h * float(tab.gamma[i])) * dfdt
+            us.append(self.linear_solve.solve(factors, rhs))
+
+        y1 = y0
+        y_error = jnp.zeros_like(y0)
+        for i in range(tab.stages):
+            if tab.m[i] != 0:
+                y1 = y1 + float(tab.m[i]) * us[i]
+            if tab.e[i] != 0:
+                y_error = y_error + float(tab.e[i]) * us[i]
+        if tab.dense is None:
+            f1 = f(t1, y1)
+            dense_info = dict(y0=y0, y1=y1, k0=h * f0, k1=h * f1)
+        else:
+            rows = []
+            for coeffs in tab.dense:
+                row = jnp.zeros_like(y0)
+                for i, coeff in enumerate(coeffs):
+                    if coeff != 0:
+                        row = row + float(coeff) * us[i]
+                rows.append(row)
+            dense_info = dict(y0=y0, y1=y1, q=jnp.stack(rows))
+        return y1, y_error, dense_info, None, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
+
+
+class Ros3(AbstractRosenbrock):
+    """ROS3 (Sandu et al. 1997): L-stable Rosenbrock method of order 3, embedded order 2.
+
+    3 stages, 2 evaluations of ``f`` plus one for the dense output, one Jacobian and one
+    LU factorisation per step.
+    """
+
+    tableau: ClassVar[RosenbrockTableau] = _ROS3
+
+
+class Rodas4P(AbstractRosenbrock):
+    """Rodas4P (Steinebach 1995): stiffly accurate, L-stable Rosenbrock method of order 4
+    (embedded 3), with coefficients chosen so that Prothero-Robinson problems (a stiff mode
+    driven by a smooth forcing, as the PD loop tracking the plan) keep order 3.
+
+    6 stages and 6 evaluations of ``f`` (the first shared with the Jacobian), one LU
+    factorisation per step; 3rd-order dense output from the stages at no extra cost.
+    """
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS4P
+    interpolation_cls: ClassVar[Callable[..., RodasInterpolation]] = RodasInterpolation
+
+
+class Rodas4P2(AbstractRosenbrock):
+    """Rodas4P2 (Steinebach 2020): Rodas4P's structure and cost, with coefficients that
+    improve the order on stiff driven (Prothero-Robinson) and index-1 problems."""
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS4P2
+    interpolation_cls: ClassVar[Callable[..., RodasInterpolation]] = RodasInterpolation
