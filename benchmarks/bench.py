@@ -153,15 +153,23 @@ class MoleRunner:
             config = mole_jax.SolverConfig(solver=solver, rtol=rtol, atol=atol)
             return mole_jax.solve(model, ts_j, config)
 
-        self._run = eqx.filter_jit(run)
+        self._run = jax.jit(run)  # a Model's leaves are arrays: no filtering needed
+        self._tolerances = {}
         start = time.perf_counter()
         jax.block_until_ready(self(1e-6))
         self.first_call_s = time.perf_counter() - start
 
     def __call__(self, rtol: float, model=None):
         model = self.model if model is None else model
-        dtype = self.ts.dtype
-        sol = self._run(model, jnp.asarray(rtol, dtype), jnp.asarray(rtol * ATOL_RATIO, dtype))
+        # Tolerances as device arrays made once: two host-to-device copies per call would
+        # add ~0.1 ms to a ~1 ms run.
+        if rtol not in self._tolerances:
+            dtype = self.ts.dtype
+            self._tolerances[rtol] = (
+                jnp.asarray(rtol, dtype),
+                jnp.asarray(rtol * ATOL_RATIO, dtype),
+            )
+        sol = self._run(model, *self._tolerances[rtol])
         return jax.block_until_ready(sol)
 
 
@@ -257,6 +265,8 @@ def section_single(ctx: dict, quick: bool) -> dict:
             entry.update(error_m=position_error(sol.ys, ref), num_steps=int(sol.num_steps),
                          num_rejected=int(sol.num_rejected_steps))  # fmt: skip
         out["methods"][f"mole_jax_{name}"] = entry
+        if name == "kvaerno3":
+            ctx["kvaerno3_rtol"] = chosen
         print(f"  mole_jax {name}: rtol {chosen}", _fmt_timing(entry.get("timing")), flush=True)
         if name == DEFAULT_SOLVER:
             out["loop_floor"] = _loop_floor(runner, entry, repeats_jax)
@@ -357,7 +367,7 @@ def section_batch(ctx: dict, quick: bool) -> dict:
                                      rtol=1e-11, atol=1e-13)  # fmt: skip
                 out["member_errors_m"][f"radius_{r:g}"] = position_error(sol.ys[i], tight["y"])
 
-    out["devices"] = _batch_on_devices(solver_name, rtol, (8,) if quick else (1024, 4096))
+    out["devices"] = _batch_on_devices(solver_name, rtol, (8,) if quick else (256, 512, 1024, 4096))
 
     method, s_rtol = ctx.get("best_scipy", ("LSODA", 1e-4))
     k = 2 if quick else 8
@@ -465,45 +475,57 @@ def section_gradient(ctx: dict, quick: bool) -> dict:
                         base, (d[0], d[1], d[2]))  # fmt: skip
         return eqx.tree_at(lambda m: (m.driver.kp, m.driver.kd), m, (params["kp"], params["kd"]))
 
-    for adjoint_name, adjoint in (
-        ("recursive_checkpoint", diffrax.RecursiveCheckpointAdjoint()),
-        ("forward_mode", diffrax.ForwardMode()),
-    ):
-        config = mole_jax.SolverConfig(
-            solver=mole_jax.SOLVERS[solver_name](), rtol=rtol, atol=rtol * ATOL_RATIO,
-            adjoint=adjoint,
-        )  # fmt: skip
+    def costs(solver_name, rtol):
+        adjoints = {}
+        for adjoint_name, adjoint in (
+            ("recursive_checkpoint", diffrax.RecursiveCheckpointAdjoint()),
+            ("forward_mode", diffrax.ForwardMode()),
+        ):
+            config = mole_jax.SolverConfig(
+                solver=mole_jax.SOLVERS[solver_name](), rtol=rtol, atol=rtol * ATOL_RATIO,
+                adjoint=adjoint,
+            )  # fmt: skip
 
-        def loss(params, config=config):
-            sol = mole_jax.solve(model_of(params), ts, config)
-            return jnp.sum((sol.ys[:, :2] - reference) ** 2)
+            def loss(params, config=config):
+                sol = mole_jax.solve(model_of(params), ts, config)
+                return jnp.sum((sol.ys[:, :2] - reference) ** 2)
 
-        fwd = jax.jit(loss)
-        if adjoint_name == "forward_mode":
-            grad = jax.jit(jax.jacfwd(loss))
-        else:
-            grad = jax.jit(jax.grad(loss))
-        entry = {}
-        for label, fn in (("forward", fwd), ("gradient", grad)):
-            start = time.perf_counter()
-            compiled = fn.lower(params0).compile()
-            entry[f"{label}_compile_s"] = time.perf_counter() - start
-            mem = compiled.memory_analysis()
-            if mem is not None:
-                entry[f"{label}_peak_bytes"] = int(
-                    mem.temp_size_in_bytes + mem.argument_size_in_bytes
-                    + mem.output_size_in_bytes
-                )  # fmt: skip
-            entry[label] = median_time(
-                lambda c=compiled: jax.block_until_ready(c(params0)), repeats
+            fwd = jax.jit(loss)
+            if adjoint_name == "forward_mode":
+                grad = jax.jit(jax.jacfwd(loss))
+            else:
+                grad = jax.jit(jax.grad(loss))
+            entry = {}
+            for label, fn in (("forward", fwd), ("gradient", grad)):
+                start = time.perf_counter()
+                compiled = fn.lower(params0).compile()
+                entry[f"{label}_compile_s"] = time.perf_counter() - start
+                mem = compiled.memory_analysis()
+                if mem is not None:
+                    entry[f"{label}_peak_bytes"] = int(
+                        mem.temp_size_in_bytes + mem.argument_size_in_bytes
+                        + mem.output_size_in_bytes
+                    )  # fmt: skip
+                entry[label] = median_time(
+                    lambda c=compiled: jax.block_until_ready(c(params0)), repeats
+                )
+            g = grad(params0)
+            entry["gradient_finite"] = bool(all(np.all(np.isfinite(v)) for v in g.values()))
+            entry["ratio"] = entry["gradient"]["median_s"] / entry["forward"]["median_s"]
+            adjoints[adjoint_name] = entry
+            print(
+                f"  gradient {solver_name} ({adjoint_name}): ratio {entry['ratio']:.2f}", flush=True
             )
-        g = grad(params0)
-        entry["gradient_finite"] = bool(all(np.all(np.isfinite(v)) for v in g.values()))
-        entry["ratio"] = entry["gradient"]["median_s"] / entry["forward"]["median_s"]
-        out["adjoints"][adjoint_name] = entry
-        print(f"  gradient ({adjoint_name}): ratio {entry['ratio']:.2f}", flush=True)
-        if quick:
-            break
+            if quick:
+                break
+        return adjoints
+
+    out["adjoints"] = costs(solver_name, rtol)
+    # The ESDIRK for comparison: a Rosenbrock step differentiates its own Jacobian
+    # (second derivatives of the vector field), Kvaerno3's chord iterations do not.
+    other = ctx.get("kvaerno3_rtol")
+    if not quick and other is not None and solver_name != "kvaerno3":
+        out["kvaerno3"] = {"rtol": other, "adjoints": costs("kvaerno3", other)}
     # Check the reverse-mode gradient against a central difference along one direction.
     if not quick:
         config = mole_jax.SolverConfig(solver=mole_jax.SOLVERS[solver_name](), rtol=1e-8,
@@ -524,6 +546,16 @@ def section_gradient(ctx: dict, quick: bool) -> dict:
         }
     best = min(out["adjoints"].values(), key=lambda e: e["ratio"])
     out["ratio"] = best["ratio"]
+    if "kvaerno3" in out:
+        k3 = min(out["kvaerno3"]["adjoints"].values(), key=lambda e: e["ratio"])
+        out["kvaerno3"]["ratio"] = k3["ratio"]
+        fastest_forward = min(e["forward"]["median_s"] for e in out["adjoints"].values())
+        fastest_gradient = min(
+            e["gradient"]["median_s"]
+            for block in (out["adjoints"], out["kvaerno3"]["adjoints"])
+            for e in block.values()
+        )
+        out["fastest_gradient_vs_fastest_forward"] = fastest_gradient / fastest_forward
     return out
 
 

@@ -22,76 +22,77 @@ TARGETS = {
 
 #: What was changed for speed, with the measured effect.
 CHANGES = """\
-### Changed for speed: jumps (`mole_jax/_simulate.py`)
+### Changed for speed
 
-The plan's rate jumps at its segment changes (t = 1,000 s and 3,618 s) and stops at its
-end, which is where a Table 2 run ends. Saving every step showed the solver creeping up to
-each of these times in ~30 shrinking steps, each after a rejection (Zeno-like): with
-`ClipStepSizeController(jump_ts=...)` the step ends at `prevbefore(J)`, but a stage time
-`t0 + c (t1 - t0)` (Kvaerno3's last stage, `c = 1`) can round onto `J`; and at the end the
-last stage lands on `t1`, where the plan reports "stopped" (moving the end jump out, as
-before, does not help: the vector field still sees it). `_solve` now (a) brackets each jump
-by 16 ulps, `jump_ts = [J (1 - d), J (1 + d)]`, so every stage of the step before sits on
-the left, a ~1e-11 s step crosses the jump, and the next starts on the right; (b) evaluates
-the vector field at `min(t, t1 (1 - d))`, so no stage sees past the end. Same equations,
-same or smaller errors against `shared/reference/*.csv`; steps for Table 2 (121 saves):
+**1. A Rosenbrock solver (`mole_jax/_rosenbrock.py`), now the default.** The tracking
+system is stiff and nearly linear, so instead of an ESDIRK's Newton (chord) iterations per
+stage, one exact Jacobian per step (`jax.linearize`, pushed along 9 columns; `df/dt` from
+the same linearisation) and one linear solve per stage. No iterations, no convergence
+tests: a step is a fixed, short sequence of operations. The method matters:
 
-| rtol | steps before | steps after | position error vs tight reference, before / after |
-|---|---|---|---|
-| 1e-6 (default) | 490 (128 rejected) | 294 (11 rejected) | 2.6e-9 / 2.9e-9 m |
-| 1e-4 | 236 (93 rejected) | 92 (2 rejected) | 2.4e-7 / 2.0e-7 m |
-| 1e-3 | 74 (30 rejected) | 63 (1 rejected) | 1.9e-4 / 1.2e-6 m |
-| 1e-2 | 56 (20 rejected) | 49 (0 rejected) | 1.9e-4 / 5.4e-6 m |
+| method (Table 2, rtol 1e-4) | steps | what limits it |
+|---|---|---|
+| ROS3 (order 3, L-stable) | 670 | order reduction (O(h^2) local error, see below) |
+| Rodas3 (not shipped) | 10,168 at rtol 1e-6 | worse: O(h) in `vy`, ~0.25 s steps on the arc |
+| Rodas4P (Steinebach 1995) | 61 | keeps order 3 on such problems |
+| **Rodas4P2** (Steinebach 2020, default) | 52 | the same, with a better error estimate |
+| Kvaerno3 (previous default) | 106 | - |
 
-Before, the loosest tolerance meeting 1e-5 m was rtol 1e-4 (the creeping at the end cost
-1.9e-4 m at looser ones); after, rtol 1e-2. Measured in one process (medians of 30):
-at the accuracy target 12.4-14.0 ms before, 2.9-3.1 ms after (**4.3-4.5x**); at the
-default rtol 1e-6, 25.6 ms before, 14.7-15.3 ms after (1.7x).
+The PD loop is a stiff mode driven by the plan (a Prothero-Robinson problem): methods
+without the extra order conditions lose order on it (`tests/test_rosenbrock.py` measures
+it on `y' = lambda (y - sin t) + cos t`). At the default tolerance (rtol 1e-6): 214 steps
+against Kvaerno3's 312.
 
-The other references: total memory (Earth) 470 -> 274 steps, linear/lateral/tensor
-857 -> 849, open loop 715 -> 715 (no jumps). Solvers with a stage beyond the step end
-(Kvaerno4 `c = 1.15`, Kvaerno5 `c = 1.23`) still see a jump inside the step: Kvaerno3
-stays the default (it is also the fastest here).
+**2. A 3x3 linear solve (`SecondOrderBlocks`).** The state is `(q, v, N, e)` with
+`dq/dt = v` exactly, `dN/dt` independent of `N` and `e`, and nothing depending on the
+quadratures `e` (work, dissipation); `tests/test_rosenbrock.py` checks this structure of
+`Model`'s Jacobian for every driver, memory, projection and profile. Eliminating `q`, `N`
+and `e` leaves one 3x3 system per stage, inverted explicitly (elementwise operations only,
+no LAPACK call): equal to pivoted LU to 1e-12 of scale for `h` from 1e-7 s to 1e4 s.
+Batched (1,024 members) it was 1,345 -> 1,863 runs/s over dense LU.
+
+**3. Jumps without a bracket.** The plan's rate jumps at its segment changes. The solver
+steps to the float below each jump `J` and restarts from the float above; the dynamics
+take the plan's segments as `(start, end]` (`Plan.state(t, closed="right")`), so a stage
+that rounds onto `J` still sees its own segment. This replaces the 16-ulp bracket, whose
+~1e-11 s crossing step forced the step size to regrow from 1e-11 s twice per run: the
+Rosenbrock method takes a 37 s step straight after the jump at 1,000 s (93 -> 52 steps at
+rtol 1e-4). Kvaerno3 now takes 56 steps at 1e-2 (was 49 with the bracket): it rejects its
+first step after each jump.
+
+**4. Per-call overhead.** The plan's segment start points are computed once per solve
+(`Plan.prepare`), not in a `lax.scan` inside every evaluation; `simulate` is a `jax.jit`
+(no filtering) and fetches its two status flags in one transfer: ~0.3-0.5 ms less per call
+at ~1 ms a run.
 """
 
 #: What limits each target where it is missed: measured (profiles in README.md).
 LIMITS = """\
 ### What limits the missed targets (measured, not guessed)
 
-Profiles: `results/profile_single.txt` and `results/profile_batch1024.txt`
-(`python benchmarks/profile_step.py --batch 1` / `--batch 1024`, Kvaerno3 rtol 1e-2).
-
-- **Single run: the cost per evaluation on XLA:CPU, not the arithmetic, nor the steps.**
-  At the accuracy target Kvaerno3 takes 49 steps; the trace counts 608 triangular solves,
-  i.e. ~300 chord iterations (~6 per step: 3 implicit stages x 2) plus ~100 Jacobian/LU
-  evaluations: about as many right-hand-side evaluations as LSODA's 419. Each mole_jax
-  step executes ~510 XLA thunks on 11 numbers (stage loop, chord loops, LU and triangular
-  solves, error norm, PID and jump clipping, dense output, saving): ~45-60 us per step,
-  ~7 us per evaluation against scipy's ~25 us (Python overhead). So the ratio is ~3x, and
-  20x would need ~6x fewer thunks per chord iteration (a fused, problem-specific step;
-  diffrax's generic step cannot be trimmed from outside). The 49 steps are where the
-  physics needs them (10 in the start transient; 18 and 19 after the two plan segment
-  changes, which excite the -5.8e4 1/s rotational mode; 2-3 long steps in between); 14 of
-  them regrow the step from the ~1e-11 s step that crosses each jump (see above), and a
-  larger PID `factormax` removes some of them (49 -> 40 steps at factormax 1e5, measured,
-  errors unchanged) but was not adopted: ~15%, and a riskier default for other runs.
-- **Batch: the vmapped linear algebra and the whole-carry selects, on one core.** Per
-  member-step the cost falls from ~45 us (batch 1) to ~8 us (batch >= 256) and then stays
-  flat (1,900 runs/s from 256 to 4,096). At batch 1024, the batched `lu` and
-  `triangular_solve` custom calls are 43% of the profiled time: the trace shows two `lu`
-  per step (diffrax's Runge-Kutta step calls `root_finder.init` before its stage loop
-  and again at the first stage) and ~12 triangular solves per step; `vmap` of the while
-  loops turns every branch into selects over the whole carry (~1,260 thunks per step).
-  The process uses 1.2 of the 2 cores (`getrusage`); sharding the batch over two CPU
-  devices (`shard_map`, `pmap`) fails inside lineax (`pytree does not match
-  out_structure`). An explicit-inverse linear solver (batched `inv`, fused mat-vec) is
-  slower (1,530 against 1,840 runs/s at batch 1024).
-- **Gradient (met with forward mode).** Reverse mode through `RecursiveCheckpointAdjoint`
-  costs 3.3-3.5x a forward run in our runs (it recomputes the steps from checkpoints and
-  differentiates the chord iterations); forward mode (`ForwardMode`, 9 tangents through
-  every step) 1.4-1.9x. For a handful of parameters, use `ForwardMode` + `jax.jacfwd`.
-- **Compile.** ~4-5 s for one structure on an idle core; 8-17 s while other developers
-  compile on this machine (vmapped and gradient structures compile separately).
+- **Single run: diffrax's loop on XLA:CPU, not the model.** The floor line under table 1
+  runs the same solver on a linear ODE whose evaluations cost nothing: ~0.4-0.5 ms for
+  41 steps, i.e. about 20x LSODA before any physics. Regressing time on steps for the model
+  (rtol 1e-3 ... 1e-7, 68-493 steps, min of 30 runs) gives ~0.12 ms fixed and ~14 us per
+  step (5 us of it the loop, the controller, saving and the 3x3 algebra; the rest six
+  evaluations of the vector field and its linearisation, ~190 fused XLA kernels per step).
+  At 52 steps that is ~1 ms; 20x LSODA needs ~0.5 ms, i.e. half the steps or half the
+  kernels per step. The steps are where the physics needs them: 17 in the start-up
+  transient (tolerance-limited by the tiny states at rest), ~28 on the arc (limited by the
+  embedded estimate of `N_y`, ~80x pessimistic at 100 s steps: `benchmarks/README.md`),
+  a few after each jump.
+- **Batch: arithmetic per member-step, and the second core.** ~3 us per member and step
+  from batch 256 on (six vector-field evaluations plus a 9-column linearisation of
+  11 numbers); one XLA device uses ~1.2 of the 2 cores. One XLA host device per core
+  (`--xla_force_host_platform_device_count=2`, members split with `shard_map`) gives
+  1.5-1.7x more; the machine is shared, so the second core is not always free.
+- **Gradient with the default solver.** A Rosenbrock step differentiates its own
+  Jacobian, so a tangent through a step costs second derivatives of the vector field
+  (9 parameters x 9 columns): forward mode is ~4x a (fast) forward run. Kvaerno3's chord
+  iterations need no second derivatives: its forward-mode gradient is ~1.4x its own
+  (slower) forward run, and in absolute time the two gradients are about equal.
+- **Compile.** ~3.5-4.5 s for one structure on an idle core; 8-17 s while other
+  developers compile on this machine (vmapped and gradient structures compile separately).
 """
 
 
@@ -175,10 +176,14 @@ def render(results: dict, calibration: dict | None = None) -> str:
     if batch:
         lines += _batch(batch)
         summary.append(("batch", batch.get("speedup")))
+        if batch.get("speedup_devices"):
+            summary.append(("batch", batch["speedup_devices"], "(one XLA device per core)"))
     grad = results.get("gradient")
     if grad:
         lines += _gradient(grad)
-        summary.append(("gradient", grad.get("ratio")))
+        summary.append(("gradient", grad.get("ratio"), f"({grad['solver']})"))
+        if "kvaerno3" in grad:
+            summary.append(("gradient", grad["kvaerno3"]["ratio"], "(kvaerno3)"))
     start = results.get("startup")
     if start:
         lines += _startup(start)
@@ -189,8 +194,10 @@ def render(results: dict, calibration: dict | None = None) -> str:
     if calibration:
         lines += _calibration(calibration)
     table = ["## Targets", "", "| target | measured | status |", "|---|---|---|"]
-    for key, value in summary:
+    for key, value, *note in summary:
         desc, op, target = TARGETS[key]
+        if note:
+            desc = f"{desc} {note[0]}"
         shown = (
             "-" if value is None else (f"{value:.1f}x" if key != "compile" else f"{value:.1f} s")
         )
@@ -242,6 +249,17 @@ def _single(s: dict) -> list[str]:
             f" {d['n_save']} saved times) | | | {d['num_steps']} steps |"
             f" {_ms(d['timing']['median_s'])} | |"
         )
+    floor = s.get("loop_floor")
+    if floor and "timing" in floor:
+        out += [
+            "",
+            f"Floor: the same solver, tolerance and saves on a linear 11-state ODE"
+            f" (`y' = A y + b`, A the model's Jacobian; evaluations cost next to nothing):"
+            f" {floor['num_steps']} steps in {_ms(floor['timing']['median_s'])} ms, against"
+            f" {floor['model_num_steps']} steps in {_ms(floor['model_timing']['median_s'])} ms"
+            " for the model. That much is diffrax's loop, the controller, saving and the"
+            " solver's linear algebra on XLA:CPU.",
+        ]
     fs = s["methods"].get("numpy_fixed_step", {})
     if fs:
         out += [
@@ -287,12 +305,29 @@ def _batch(b: dict) -> list[str]:
         f" {s['runs_per_s']:.0f} | | 1x |",
         "",
     ]
+    dev = b.get("devices", {})
+    for r in dev.get("rows", []):
+        out.insert(
+            -2,
+            f"| {r['batch']} on {dev['devices']} XLA host devices (`shard_map`) |"
+            f" {r['first_call_s']:.1f} | {_ms(r['timing']['median_s'])} |"
+            f" {r['runs_per_s']:.0f} | {r['max_steps_member']} |"
+            f" {r['runs_per_s'] / s['runs_per_s']:.1f}x |",
+        )
+    if "error" in dev:
+        out += ["Multi-device run failed: " + dev["error"].splitlines()[-1], ""]
     if "member_errors_m" in b:
         errs = ", ".join(f"{k}: {v:.1e} m" for k, v in b["member_errors_m"].items())
         out += [f"Accuracy of the extreme members against their own tight scipy runs: {errs}.", ""]
     out += [
         f"**Best batched throughput: {b['speedup']:.1f}x the serial scipy loop "
-        f"(batch {b['best_batch']}).**",
+        f"(batch {b['best_batch']}, one device)"
+        + (
+            f"; {b['speedup_devices']:.1f}x on one XLA host device per core"
+            f" (batch {b['best_devices_batch']}).**"
+            if b.get("speedup_devices")
+            else ".**"
+        ),
         "",
     ]
     return out
@@ -307,16 +342,21 @@ def _gradient(g: dict) -> list[str]:
         " compile fwd / grad, s |",
         "|---|---|---|---|---|---|",
     ]
-    for name, e in g["adjoints"].items():
-        mem = (
-            f"{e.get('forward_peak_bytes', 0) / 1024:.0f} KiB /"
-            f" {e.get('gradient_peak_bytes', 0) / 1024:.0f} KiB"
-        )
-        out.append(
-            f"| {name} | {_ms(e['forward']['median_s'])} | {_ms(e['gradient']['median_s'])} |"
-            f" {e['ratio']:.2f} | {mem} | {e['forward_compile_s']:.1f} /"
-            f" {e['gradient_compile_s']:.1f} |"
-        )
+    blocks = [(g["solver"], g["adjoints"])]
+    if "kvaerno3" in g:
+        blocks.append((f"kvaerno3 rtol {g['kvaerno3']['rtol']:g}", g["kvaerno3"]["adjoints"]))
+    for solver, adjoints in blocks:
+        for name, e in adjoints.items():
+            mem = (
+                f"{e.get('forward_peak_bytes', 0) / 1024:.0f} KiB /"
+                f" {e.get('gradient_peak_bytes', 0) / 1024:.0f} KiB"
+            )
+            out.append(
+                f"| {solver}: {name} | {_ms(e['forward']['median_s'])} |"
+                f" {_ms(e['gradient']['median_s'])} |"
+                f" {e['ratio']:.2f} | {mem} | {e['forward_compile_s']:.1f} /"
+                f" {e['gradient_compile_s']:.1f} |"
+            )
     if "check_dloss_dkp_axial" in g:
         c = g["check_dloss_dkp_axial"]
         out += [
@@ -324,7 +364,13 @@ def _gradient(g: dict) -> list[str]:
             f"Check (rtol 1e-8): dL/dK_P,axial = {c['grad']:.6e} by reverse mode,"
             f" {c['central_difference']:.6e} by central difference.",
         ]
-    out += ["", f"**Best ratio: {g['ratio']:.2f}x one forward run.**", ""]
+    out += ["", f"**Best ratio ({g['solver']}): {g['ratio']:.2f}x one forward run.**"]
+    if "kvaerno3" in g:
+        out += [
+            f"Kvaerno3: {g['kvaerno3']['ratio']:.2f}x its own forward run. The fastest gradient"
+            f" costs {g['fastest_gradient_vs_fastest_forward']:.2f}x the fastest forward run.",
+        ]
+    out.append("")
     return out
 
 

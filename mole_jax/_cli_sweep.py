@@ -15,7 +15,7 @@ plus a [sweep] table:
     "robot.a_over_b" = [0.25, 1.0, 4.0]
     # "soil.k1" = [[1.0, 100.0, 1.0]]      # list keys take a list of lists
     # num_save = 201                       # saved states per member (all members alike)
-    # chunk_size = 64                      # members per compiled batch
+    # chunk_size = 256                     # members per compiled batch
 
 Members that last different times save at t = progress * duration (progress 0..1), so
 all share the progress axis; t, the planned arc length s_ref and planned depth x_ref are

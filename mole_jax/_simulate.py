@@ -4,6 +4,7 @@ import dataclasses
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -152,9 +153,9 @@ def _check_model(model: Model, y0: Array) -> Array:
     return eqx.error_if(y0, bad, "robot: mass, length and inertia must be > 0")
 
 
-@eqx.filter_jit
-def _solve_jit(model, ts, rtol, atol, solver, adjoint, max_steps):
-    return _solve(model, ts, rtol, atol, solver, adjoint, max_steps)
+# jax.jit rather than eqx.filter_jit: a Model's leaves are all arrays and its structure is
+# static, and at ~1 ms a run the ~0.3 ms of filtering per call was measurable.
+_solve_jit = jax.jit(_solve, static_argnames=("solver", "adjoint", "max_steps"))
 
 
 def solve(model: Model, ts: Times, config: SolverConfig = SolverConfig()) -> Solution:
@@ -211,11 +212,13 @@ def simulate(
         ts_host,
         np.asarray(config.rtol, dtype),
         np.asarray(config.atol, dtype),
-        config.solver,
-        config.adjoint,
-        config.max_steps,
+        solver=config.solver,
+        adjoint=config.adjoint,
+        max_steps=config.max_steps,
     )
-    if throw and not (int(sol.result) == 0 and bool(sol.finite)):
+    # One device-to-host transfer for both flags (each costs ~0.1 ms on its own).
+    result, finite = jax.device_get((sol.result, sol.finite))
+    if throw and not (int(result) == 0 and bool(finite)):
         raise SimulationError(
             f"{name}: solver failed after {int(sol.num_steps)} steps: {sol.message()} "
             f"(max_steps = {config.max_steps}, rtol = {config.rtol}, atol = {config.atol})"

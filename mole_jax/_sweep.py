@@ -53,7 +53,8 @@ from ._simulate import SolverConfig, _result_message, solve
 #: (a Table 2 run at its default interval t1/10 would save 25,000 states per member).
 DEFAULT_NUM_SAVE = 201
 #: Default chunk size (members per compiled batch), rounded up to a multiple of the devices.
-DEFAULT_CHUNK_SIZE = 64
+#: 256: the best throughput measured on 2 cores with one or two XLA devices (RESULTS.md).
+DEFAULT_CHUNK_SIZE = 256
 
 #: Keys that change the model's structure (or the saved-time grid): one sweep each.
 NOT_SWEEPABLE = {

@@ -25,7 +25,7 @@ def _variant(i):
 
 
 def _cache_size():
-    return _simulate._solve_jit._cached._cache_size()
+    return _simulate._solve_jit._cache_size()
 
 
 def test_new_values_do_not_recompile():

@@ -30,8 +30,9 @@ def test_matches_reference(reference_dir, case):
     ts = np.linspace(0.0, cfg.duration, ref.shape[0])
     # One decade tighter than the default: with lateral actuation F contains
     # K_D3/l_F * (angular-rate error), which multiplies the solver's error in omega by
-    # 2e4 N s; at the default rtol=1e-6/atol=1e-9 F is off by 1.4e-4 of its range there
-    # (the states by < 1e-6). test_defaults_meet_reference covers the default settings.
+    # 1.25e4 N s; at the default rtol=1e-6/atol=1e-9 F is off by 1.4e-3 of its range there
+    # with Rodas4P2 (1.4e-4 with Kvaerno3; the states by < 3e-6).
+    # test_defaults_meet_reference covers the default settings.
     sol = mj.simulate(cfg.model, ts, mj.SolverConfig(rtol=1e-7, atol=1e-10), name=case)
     out = mj.outputs(cfg.model, sol)
     for col in ref.dtype.names[1:]:
