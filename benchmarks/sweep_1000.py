@@ -1,6 +1,6 @@
 """A 1,000-member sweep on the CPU: time and memory (issue 3).
 
-    python benchmarks/sweep_1000.py [--chunk 64] [--num-save 201]
+    python benchmarks/sweep_1000.py [--chunk 256] [--num-save 201]
 
 Table 2 tracking (the paper's plan, 2 mm/s, ~5,000 s simulated per member) over a
 10 x 10 x 10 grid of R_s, V_s and the soil stiffness k1 (k2/k1 = 0.5). Prints the
@@ -20,7 +20,7 @@ import mole_jax
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--chunk", type=int, default=64)
+    ap.add_argument("--chunk", type=int, default=256)
     ap.add_argument("--num-save", type=int, default=201)
     args = ap.parse_args()
     axes = {
