@@ -109,7 +109,7 @@ def _run(base, axes, *, mode="grid", num_save, chunk, log):
 # Scales (Table 1, Moon): t1 = 2 pi sqrt(m/k1), v1 = L_B/t1
 # --------------------------------------------------------------------------------------
 
-#: Open-loop runs: lightly damped oscillations take ~200 steps per period with Kvaerno3.
+#: Open-loop runs: lightly damped oscillations take hundreds of steps per period.
 _OPEN_SOLVER = {"max_steps": 65_536}
 _T1 = 2 * math.pi * math.sqrt(1.0 / 10.0)
 _V1 = 1.0 / _T1
