@@ -46,7 +46,8 @@ def worker(checkpoints: int | None, n_times: int, repeats: int, fit_steps: int) 
     import numpy as np
 
     import mole_jax as mj
-    from mole_jax import _calibrate as cal
+    from mole_jax._calibrate import CHANNELS
+    from mole_jax._calibrate._problem import loss_and_grad
 
     run = mj.load_run(None)  # Table 2
     ts = np.linspace(0.0, run.duration, n_times + 1)[1:]
@@ -59,7 +60,7 @@ def worker(checkpoints: int | None, n_times: int, repeats: int, fit_steps: int) 
         forward.append(time.perf_counter() - t0)
     rng = np.random.default_rng(0)
     data = {"t": ts}
-    for c in cal.CHANNELS:
+    for c in CHANNELS:
         clean = np.asarray(out[c])
         data[c] = clean + 0.005 * np.std(clean) * rng.standard_normal(ts.size)
     start = {
@@ -85,9 +86,7 @@ def worker(checkpoints: int | None, n_times: int, repeats: int, fit_steps: int) 
     jac_s = time.perf_counter() - t0
     temp_mb = None
     try:
-        lowered = cal._loss_and_grad.lower(
-            jax.numpy.asarray(problem.u0), problem.static, problem.data
-        )
+        lowered = loss_and_grad.lower(jax.numpy.asarray(problem.u0), problem.objective)
         analysis = lowered.compile().compiled.memory_analysis()
         temp_mb = analysis.temp_size_in_bytes / 2**20
     except Exception:  # noqa: BLE001 (not every backend/version reports it)

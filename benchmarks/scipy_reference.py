@@ -1,11 +1,11 @@
-"""An independent NumPy/scipy implementation of the Table 2 tracking run (MODEL.md 1-6).
+"""An independent NumPy/scipy implementation of the Table 2 tracking run (docs/model.md 1-6).
 
-Written from MODEL.md directly (it imports nothing from ``mole_jax``), as the baseline the
+Written from docs/model.md directly (it imports nothing from ``mole_jax``), as the baseline the
 benchmarks compare against: the same equations, integrated by ``scipy.integrate.solve_ivp``
 (BDF, LSODA, Radau) or by a plain NumPy fixed-step loop.
 
 The case: constant soil (``k1``, ``k2``), ``paper`` projection, ``incremental`` memory,
-PD tracking with ``independent`` actuation (Eq. 24), a dogleg plan (MODEL.md section 6).
+PD tracking with ``independent`` actuation (Eq. 24), a dogleg plan (docs/model.md section 6).
 The state is the 11 components integrated by mole_jax, in the same order:
 ``(x, y, theta, vx, vy, omega, Nx, Ny, Ntheta, work, dissipation)`` (m, m, rad, m/s, m/s,
 rad/s, N, N, N m, J, J), so that both sides integrate the same system.
@@ -37,7 +37,7 @@ N_STATE = 11
 
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """The Table 2 case's parameters (SI), defaults as MODEL.md and Table 1/2."""
+    """The Table 2 case's parameters (SI), defaults as docs/model.md and Table 1/2."""
 
     mass: float = 1.0  # kg
     length: float = 1.0  # m, L_B

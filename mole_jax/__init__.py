@@ -1,13 +1,14 @@
 """mole_jax: a differentiable JAX simulator of a mole-type burrowing robot.
 
 The model is the 3-DOF rigid rod of "Predictive Model of a Mole-Type Burrowing Robot for
-Lunar Subsurface Exploration", as fixed by MODEL.md. Units are SI throughout.
+Lunar Subsurface Exploration", as fixed by docs/model.md. Units are SI throughout.
 
 float64 is enabled on import (the Table 2 tracking system is stiff and its saved
 quantities span ten orders of magnitude); set ``MOLE_JAX_ENABLE_X64=0`` before importing
 to keep JAX's float32 default.
 """
 
+import importlib.metadata as _metadata
 import os as _os
 
 import jax as _jax
@@ -19,16 +20,23 @@ from ._calibrate import (  # noqa: E402
     CalibrationProblem,
     CalibrationResult,
     Reference,
+    Study,
     build_problem,
     calibrate,
+    load_study,
     plot_fit,
     read_reference_csv,
 )
 from ._config import (  # noqa: E402
+    KEYS,
     SOLVERS,
     ConfigError,
+    Key,
+    Members,
     RunConfig,
+    default_config_toml,
     gravity_value,
+    load_members,
     load_run,
     read_toml,
 )
@@ -51,6 +59,12 @@ from ._outputs import (  # noqa: E402
     scales,
 )
 from ._plan import DLS_LENGTH, Plan, PreparedPlan, dls_from_radius, radius_from_dls  # noqa: E402
+from ._plot import plot_sweep  # noqa: E402
+from ._progress import (  # noqa: E402
+    AbstractProgressMeter,
+    QuietProgressMeter,
+    TextProgressMeter,
+)
 from ._regolith import (  # noqa: E402
     GRAVITY,
     AbstractProfile,
@@ -92,9 +106,20 @@ from ._sweep import (  # noqa: E402
     sweep,
 )
 
-__version__ = "0.1.0"
+try:
+    __version__ = _metadata.version("mole_jax")
+except _metadata.PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
 
 __all__ = [
+    "AbstractProgressMeter",
+    "default_config_toml",
+    "Key",
+    "KEYS",
+    "load_members",
+    "Members",
+    "QuietProgressMeter",
+    "TextProgressMeter",
     "AbstractDriver",
     "AbstractProfile",
     "AbstractProjection",
@@ -115,6 +140,7 @@ __all__ = [
     "LayeredProfile",
     "LinearProfile",
     "load_run",
+    "load_study",
     "load_sweep",
     "Model",
     "N_STATE",
@@ -125,6 +151,7 @@ __all__ = [
     "PDTracking",
     "Plan",
     "plot_fit",
+    "plot_sweep",
     "prepare_sweep",
     "radius_from_dls",
     "read_reference_csv",
@@ -152,6 +179,7 @@ __all__ = [
     "Ros3",
     "SecondOrderBlocks",
     "STATE_NAMES",
+    "Study",
     "Sweep",
     "sweep",
     "SweepError",

@@ -64,7 +64,7 @@ class OpenLoop(AbstractDriver):
 
 
 class PDTracking(AbstractDriver):
-    """PD tracking of a planned path, errors in body axes (Eqs. 23-24; MODEL.md section 5).
+    """PD tracking of a planned path, errors in body axes (Eqs. 23-24; docs/model.md section 5).
 
     ``e = (T^T (r_d - r), theta_d - theta)``, ``edot = (T^T (rdot_d - rdot),
     thetadot_d - thetadot)`` and ``Q = K_P e + K_D edot`` element-wise.

@@ -1,4 +1,4 @@
-"""The equations of motion (Eq. 10 in the inertial frame; MODEL.md sections 4-5)."""
+"""The equations of motion (Eq. 10 in the inertial frame; docs/model.md sections 4-5)."""
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -82,7 +82,7 @@ class Model(eqx.Module):
         return jnp.zeros(N_STATE, dtype=self.robot.mass.dtype)
 
     def soil_reaction(self, z: StateVector) -> tuple[Array, Array, Array]:
-        """``(N_x, N_y, N_theta)`` in body axes (MODEL.md section 4), N and N m."""
+        """``(N_x, N_y, N_theta)`` in body axes (docs/model.md section 4), N and N m."""
         if self.regolith.memory == "incremental":
             return z[6], z[7], z[8]
         x, y, th = z[0], z[1], z[2]

@@ -30,7 +30,7 @@ def safe_cosc(phi: Array) -> Array:
 
 
 def rotate_to_body(theta: Array, vx: Array, vy: Array) -> tuple[Array, Array]:
-    """Body-axis components ``T(theta)^T v`` of a global vector (MODEL.md section 1, Eq. 3)."""
+    """Body-axis components ``T(theta)^T v`` of a global vector (docs/model.md section 1, Eq. 3)."""
     c, s = jnp.cos(theta), jnp.sin(theta)
     return c * vx + s * vy, -s * vx + c * vy
 

@@ -1,4 +1,4 @@
-"""Derived outputs of a run (MODEL.md section 7) and the scales of Section 2.4."""
+"""Derived outputs of a run (docs/model.md section 7) and the scales of Section 2.4."""
 
 import equinox as eqx
 import jax
@@ -14,7 +14,7 @@ from ._simulate import Solution
 #: undefined without thrust, and NaN (never inf) marks it.
 P_THRESHOLD = 1e-9
 
-#: The trajectory columns of INTERFACE.md, in order; `outputs` returns these and more.
+#: The trajectory columns (docs/model.md section 7), in order; `outputs` returns these and more.
 TRAJECTORY_COLUMNS = (
     "t", "x", "y", "theta", "vx", "vy", "omega", "x_ref", "y_ref", "theta_ref",
     "P", "F", "M", "F_M", "F_over_P", "FM_over_P", "Rc_over_R", "power", "work",
@@ -45,7 +45,7 @@ def _ratio(num: Array, den: Array) -> Array:
 
 
 def borehole_ratio(model: Model, theta: Array, theta_path: Array) -> Array:
-    """``R_c/R = |cos dtheta| + (L_B / 2R) |sin dtheta|`` (MODEL.md section 7)."""
+    """``R_c/R = |cos dtheta| + (L_B / 2R) |sin dtheta|`` (docs/model.md section 7)."""
     robot = model.robot
     d = theta - theta_path
     return jnp.abs(jnp.cos(d)) + robot.length / robot.diameter * jnp.abs(jnp.sin(d))
@@ -86,7 +86,7 @@ def _point_outputs(model: Model, t: Array, z: Array) -> dict[str, Array]:
 
 @eqx.filter_jit
 def outputs(model: Model, solution: Solution) -> dict[str, Array]:
-    """Every saved quantity of a run (MODEL.md section 7), by column name.
+    """Every saved quantity of a run (docs/model.md section 7), by column name.
 
     Keys: `TRAJECTORY_COLUMNS` and `EXTRA_COLUMNS` (units in `UNITS`). Open-loop runs
     have NaN in the plan-related columns (``*_ref``, errors, ``Rc_over_R``).

@@ -30,7 +30,7 @@ class Plan(eqx.Module):
     The path starts at the surface, vertical: ``(x, y, theta) = (0, 0, 0)``. Segment ``i``
     has arc length ``L_i`` and curvature ``kappa_i = dtheta/ds`` (1/m, positive turns
     towards +y). The planned point moves as ``s(t) = V_s t``, held at the path's end
-    (MODEL.md section 6), so ``q_d = (x_p(s), y_p(s), theta_p(s))`` and
+    (docs/model.md section 6), so ``q_d = (x_p(s), y_p(s), theta_p(s))`` and
     ``qdot_d = V_s (cos theta_p, sin theta_p, kappa(s))``.
 
     **Arguments:**

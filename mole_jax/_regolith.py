@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from ._custom_types import Array, ArrayLike
 from ._misc import as_float, is_concrete
 
-#: Named gravities, m/s^2 (MODEL.md section 3). The paper's "1/6 g" is ``9.80665 / 6``.
+#: Named gravities, m/s^2 (docs/model.md section 3). The paper's "1/6 g" is ``9.80665 / 6``.
 GRAVITY: dict[str, float] = {"earth": 9.80665, "moon": 1.62, "mars": 3.71}
 
 Memory = Literal["incremental", "total"]
@@ -221,14 +221,14 @@ PROJECTIONS: dict[str, type[AbstractProjection]] = {
 
 
 class Regolith(eqx.Module):
-    """The formation the robot moves through (Sections 2.3, 3, 4.4; MODEL.md sections 3-4).
+    """The formation the robot moves through (Sections 2.3, 3, 4.4; docs/model.md sections 3-4).
 
     **Arguments:**
 
     - `profile`: the stiffness profile (`ConstantProfile`, `LayeredProfile`,
       `LinearProfile`, `TabulatedProfile`).
     - `projection`: `PaperProjection()` (default, Eqs. 14-15) or `TensorProjection()`.
-    - `memory`: ``"incremental"`` (default) or ``"total"`` (MODEL.md section 4); static.
+    - `memory`: ``"incremental"`` (default) or ``"total"`` (docs/model.md section 4); static.
     - `friction`: skin-friction coefficient ``mu`` (default 0.1, Eq. 9).
     - `density`: bulk density ``rho``, kg/m^3 (default 1500).
     - `gravity`: ``g``, m/s^2 (default the Moon's, 1.62).

@@ -1,7 +1,7 @@
 """Rosenbrock (linearly implicit) Runge-Kutta solvers for diffrax.
 
 The Table 2 tracking system is stiff (an eigenvalue near -6e4 1/s) and nearly linear
-(MODEL.md section 5). An ESDIRK such as `diffrax.Kvaerno3` solves a nonlinear system per
+(docs/model.md section 5). An ESDIRK such as `diffrax.Kvaerno3` solves a nonlinear system per
 stage by Newton iterations; a Rosenbrock method instead takes one exact Jacobian per step,
 factorises ``W = I/(h gamma) - J`` once, and does one linear solve per stage: no
 iterations, no convergence tests, a fixed, short sequence of operations. On this model that

@@ -10,7 +10,7 @@ import numpy as np
 
 from ._config import RunConfig
 from ._outputs import EXTRA_COLUMNS, TRAJECTORY_COLUMNS, UNITS, outputs, scales
-from ._progress import phase
+from ._progress import AbstractProgressMeter, QuietProgressMeter
 from ._simulate import Solution, simulate
 
 
@@ -29,8 +29,38 @@ def _finite_max(a: np.ndarray) -> float | None:
     return float(np.max(a)) if a.size else None
 
 
+#: What each entry of `metrics` means, with its unit (``summary.json``'s
+#: ``metric_definitions``). "Saved times" are the run's save times (``solver.num_save``);
+#: S is the robot's reference point, the planned point is the plan's state at the same time.
+METRIC_DEFINITIONS = {
+    "final_x": "depth x of S at the last saved time, m",
+    "final_y": "horizontal position y of S at the last saved time, m",
+    "final_theta": "inclination theta (from vertical) at the last saved time, rad",
+    "final_theta_deg": "inclination theta (from vertical) at the last saved time, deg",
+    "max_Rc_over_R": "maximum over the saved times of the borehole ratio Rc/R "
+    "(docs/model.md section 7), 1; null for open-loop runs",
+    "mean_Rc_over_R": "mean over the saved times of the borehole ratio Rc/R, 1; "
+    "null for open-loop runs",
+    "max_F_over_P": "maximum over the saved times of |F/P|, lateral force over axial "
+    "thrust (where |P| >= 1e-9 N), 1",
+    "max_FM_over_P": "maximum over the saved times of |F_M/P|, torque over its lever arm "
+    "(F_M = M / l_F) over axial thrust (where |P| >= 1e-9 N), 1",
+    "rms_error": "root mean square over the saved times of the tracking error, the "
+    "distance from S to the planned point, m; null for open-loop runs",
+    "max_error": "maximum over the saved times of the tracking error, the distance from S "
+    "to the planned point, m; null for open-loop runs",
+    "max_P": "maximum over the saved times of the axial thrust P, N",
+    "max_F": "maximum over the saved times of |F|, the lateral force, N",
+    "max_M": "maximum over the saved times of |M|, the torque, N m",
+    "work": "work done by the actuation up to the last saved time, the integral of "
+    "P v_axial + F v_lateral + M omega, J",
+    "dissipation": "energy dissipated by damping up to the last saved time, J",
+}
+
+
 def metrics(o: dict[str, np.ndarray]) -> dict[str, float | None]:
-    """Headline figures of one run, from its outputs (SI; None where undefined)."""
+    """Headline figures of one run, from its outputs (SI; None where undefined); each is
+    defined in `METRIC_DEFINITIONS`."""
     err = o["tracking_error"]
     has_plan = bool(np.any(np.isfinite(err)))
     return {
@@ -52,14 +82,25 @@ def metrics(o: dict[str, np.ndarray]) -> dict[str, float | None]:
     }
 
 
-def run(config: RunConfig, *, quiet: bool = False) -> RunResult:
-    """Simulate ``config`` (raising `SimulationError` on solver failure), with progress."""
+def plan_warnings(config: RunConfig) -> list[str]:
+    """Warnings about the configuration's plan (e.g. a total depth within the arc); empty
+    for open-loop runs."""
+    return list(config.resolved.get("plan", {}).get("warnings", []))
+
+
+def run(config: RunConfig, *, progress: AbstractProgressMeter | None = None) -> RunResult:
+    """Simulate ``config`` (raising `SimulationError` on solver failure) and summarise it.
+
+    ``progress`` reports the phases (default: `QuietProgressMeter`, nothing printed).
+    """
+    progress = QuietProgressMeter() if progress is None else progress
     start = time.perf_counter()
-    with phase(f"compiling and integrating {config.name} ({config.duration:g} s simulated)",
-               quiet=quiet):  # fmt: skip
+    with progress.phase(
+        f"compiling and integrating {config.name} ({config.duration:g} s simulated)"
+    ):
         solution = simulate(config.model, config.ts, config.solver, name=config.name)
         solution.ys.block_until_ready()
-    with phase("computing outputs", quiet=quiet):
+    with progress.phase("computing outputs"):
         out = {k: np.asarray(v) for k, v in outputs(config.model, solution).items()}
     wall = time.perf_counter() - start
     sc = scales(config.model)
@@ -87,6 +128,8 @@ def run(config: RunConfig, *, quiet: bool = False) -> RunResult:
             for k in ("k1", "k2", "g_r", "t1", "t2", "t_r", "v1", "v2", "friction_stiffness")
         },  # fmt: skip
         "metrics": metrics(out),
+        "metric_definitions": METRIC_DEFINITIONS,
+        "warnings": plan_warnings(config),
         "units": "SI (m, kg, s, N, rad); DLS in deg/30 m",
     }
     return RunResult(config=config, solution=solution, outputs=out, summary=summary)

@@ -27,7 +27,7 @@ class Solution(eqx.Module):
 
     ``ys[i]`` is the state at ``ts[i]`` (components named by ``mole_jax.STATE_NAMES``).
     ``result`` is diffrax's outcome code (0: success), ``finite`` whether every saved
-    state is finite. Use `mole_jax.outputs` for the derived quantities of MODEL.md
+    state is finite. Use `mole_jax.outputs` for the derived quantities of docs/model.md
     section 7.
     """
 
@@ -48,16 +48,46 @@ class Solution(eqx.Module):
         """A human-readable status: ``"ok"`` or why the run failed."""
         result = int(self.result)
         if result != 0:
-            return _result_message(result)
+            return result_message(result)
         if not bool(self.finite):
             return "non-finite state (NaN or inf)"
         return "ok"
 
 
-def _result_message(code: int) -> str:
-    messages = diffrax.RESULTS._index_to_message
-    if 0 <= code < len(messages) and messages[code]:
-        return messages[code]
+# diffrax's outcomes by their public names (diffrax.RESULTS.<name>; those it takes from
+# lineax and optimistix included). A name a later diffrax drops is skipped; an outcome
+# not listed still reads as a failure ("solver failure"), never as success.
+_RESULT_NAMES = (
+    "successful", "max_steps_reached", "max_steps_rejected", "dt_min_reached",
+    "event_occurred", "singular", "breakdown", "stagnation", "conlim", "nonfinite_input",
+    "nonlinear_max_steps_reached", "nonlinear_divergence", "nonfinite", "internal_error",
+)  # fmt: skip
+
+
+def _result_items() -> tuple:
+    return tuple(getattr(diffrax.RESULTS, n) for n in _RESULT_NAMES if hasattr(diffrax.RESULTS, n))
+
+
+#: diffrax's outcomes, in the order of `Solution.result` codes (0: success; one past the
+#: last: an outcome not in this list).
+RESULT_ITEMS = _result_items()
+
+
+def result_code(result) -> Array:
+    """The integer code of a diffrax ``RESULTS`` item (its index in `RESULT_ITEMS`),
+    through the public comparison only: traceable, so it works under ``vmap``."""
+    code = jnp.where(result == RESULT_ITEMS[0], 0, len(RESULT_ITEMS))
+    for i, item in enumerate(RESULT_ITEMS[1:], start=1):
+        code = jnp.where(result == item, i, code)
+    return code
+
+
+def result_message(code: int) -> str:
+    """diffrax's message for a `Solution.result` code (0: ``"ok"``)."""
+    if code == 0:
+        return "ok"
+    if 0 < code < len(RESULT_ITEMS):
+        return diffrax.RESULTS[RESULT_ITEMS[code]]
     return f"solver failure (code {code})"
 
 
@@ -71,7 +101,7 @@ class SolverConfig:
     The default solver is `Rodas4P2`, a stiffly accurate, L-stable Rosenbrock method of
     order 4 with the model's block-structured linear solve (`SecondOrderBlocks`): the
     Table 2 PD system has an eigenvalue near -6e4 1/s against runs of thousands of seconds
-    (MODEL.md section 5), so explicit solvers would need ~1e8 steps, and it is nearly
+    (docs/model.md section 5), so explicit solvers would need ~1e8 steps, and it is nearly
     linear, so one exact Jacobian per step and no Newton iterations do better than an
     ESDIRK (benchmarks/RESULTS.md: 214 against 312 steps for `diffrax.Kvaerno3` at the
     default tolerances, and 3-4 times cheaper steps). `Rodas4P`, `Ros3`, diffrax's
@@ -138,7 +168,7 @@ def _solve(
     return Solution(
         ts=ts,
         ys=ys,
-        result=jnp.asarray(sol.result._value),
+        result=result_code(sol.result),
         finite=jnp.all(jnp.isfinite(ys)),
         num_steps=stats["num_steps"],
         num_accepted_steps=stats["num_accepted_steps"],

@@ -123,7 +123,7 @@ def _torque_run(memory="incremental", projection="paper", torque_bar=0.5, durati
 
 
 def _reaction(memory, projection, lever, k1, k2):
-    """N_theta(theta) for a rotation from 0 at fixed S (MODEL.md section 4)."""
+    """N_theta(theta) for a rotation from 0 at fixed S (docs/model.md section 4)."""
     if memory == "total":
         proj = mj.PaperProjection() if projection == "paper" else mj.TensorProjection()
         return lambda th: lever * float(proj(k1, k2, jnp.asarray(th))[1]) * th

@@ -6,13 +6,17 @@ four free parameters), so the loss-and-gradient and the Jacobian compile once.
 """
 
 import json
+import math
 
+import equinox as eqx
 import numpy as np
 import pytest
 
 import mole_jax as mj
-import mole_jax._cli
+import mole_jax.cli
 from mole_jax import _calibrate as cal
+from mole_jax._calibrate import _problem, _transforms
+from mole_jax._progress import AbstractProgressMeter
 
 PLAN = {"kickoff_depth": 0.3, "radius": 5.0, "angle_deg": 5.0, "total_depth": 1.0, "speed": 0.005}
 TRUTH = {"control.kp[0]": 1e3, "control.kd[0]": 100.0, "damping.cx": 10.0, "damping.ctheta": 100.0}
@@ -49,9 +53,17 @@ def reference():
     return data
 
 
+def _traces():
+    """How often the compiled loss-and-gradient and Jacobian have been traced."""
+    return {
+        "loss_and_grad": eqx.debug.get_num_traces(_problem.loss_and_grad),
+        "jacobian": eqx.debug.get_num_traces(_problem.jacobian),
+    }
+
+
 @pytest.fixture(scope="module")
 def traces_before():
-    return dict(cal.TRACE_COUNTS)
+    return _traces()
 
 
 @pytest.fixture(scope="module")
@@ -130,10 +142,43 @@ def test_adam_descends_without_recompiling(reference, recovery):
     assert any("did not converge" in w for w in r.warnings)
 
 
+class _RecordingMeter(AbstractProgressMeter):
+    def __init__(self):
+        self.events = []
+
+    def init(self, label, total=None, unit=""):
+        self.events.append(("init", label, total))
+
+    def step(self, done, info=""):
+        self.events.append(("step", done, info))
+
+    def close(self, info=""):
+        self.events.append(("close", info))
+
+    def message(self, text):
+        self.events.append(("message", text))
+
+
+def test_progress_meter_and_callback(reference, recovery):
+    refs = [mj.Reference(START_CONFIG, reference)]
+    meter = _RecordingMeter()
+    mj.calibrate(refs, FITTED, steps=3, progress=meter)
+    kinds = [e[0] for e in meter.events]
+    # Three tasks: compiling, optimising (with a total), the statistics.
+    assert kinds.count("init") == kinds.count("close") == 3
+    assert ("init", "optimising", 3) in meter.events
+    steps = [e for e in meter.events if e[0] == "step"]
+    assert [e[1] for e in steps] == [1, 2, 3] and all(e[2].startswith("loss ") for e in steps)
+    calls = []
+    r = mj.calibrate(refs, FITTED, steps=3, progress=lambda *a: calls.append(a))
+    assert [c[0] for c in calls] == [1, 2, 3] and [c[1] for c in calls] == r.loss_history[1:]
+
+
 def test_compiles_once(recovery, traces_before):
     # All fits of this file (same structure, new values) used one trace of the loss.
-    assert cal.TRACE_COUNTS["loss_and_grad"] - traces_before["loss_and_grad"] == 1
-    assert cal.TRACE_COUNTS["jacobian"] - traces_before["jacobian"] == 1
+    traces = _traces()
+    assert traces["loss_and_grad"] - traces_before["loss_and_grad"] == 1
+    assert traces["jacobian"] - traces_before["jacobian"] == 1
 
 
 # --------------------------------------------------------------------------------------
@@ -143,12 +188,12 @@ def test_compiles_once(recovery, traces_before):
 
 def test_cy_follows_cx_unless_given(reference):
     problem = mj.build_problem([mj.Reference(START_CONFIG, reference)], ["damping.cx"])
-    model = cal._models(np.array([7.0]), problem.data)[0]
+    model = problem.objective.models(np.array([7.0]))[0]
     assert float(model.damping.cx) == 7.0 and float(model.damping.cy) == 7.0
     given = _config(400.0, 250.0, 25.0, 40.0)
     given["damping"]["cy"] = 3.0
     problem = mj.build_problem([mj.Reference(given, reference)], ["damping.cx"])
-    model = cal._models(np.array([7.0]), problem.data)[0]
+    model = problem.objective.models(np.array([7.0]))[0]
     assert float(model.damping.cx) == 7.0 and float(model.damping.cy) == 3.0
 
 
@@ -157,7 +202,7 @@ def test_shared_key_is_one_parameter_and_lists_expand(reference):
             mj.Reference(TRUTH_CONFIG, reference, name="b")]  # fmt: skip
     problem = mj.build_problem(refs, ["control.kp", "damping.ctheta"], frozen=["control.kp[2]"])
     assert problem.names == ["control.kp[0]", "control.kp[1]", "damping.ctheta"]
-    models = cal._models(np.array([1.0, 2.0, 3.0]), problem.data)
+    models = problem.objective.models(np.array([1.0, 2.0, 3.0]))
     for m, kp2 in zip(models, (1e4, 1e4), strict=True):
         np.testing.assert_array_equal(np.asarray(m.driver.kp), [1.0, 2.0, kp2])
         assert float(m.damping.ctheta) == 3.0
@@ -176,17 +221,16 @@ def test_shared_key_is_one_parameter_and_lists_expand(reference):
 def test_transforms_round_trip(kind, lo, hi):
     p = np.array([10.0])
     args = (np.array([lo]), np.array([hi]), np.array([10.0 - lo]))
-    u = cal._from_natural(p, (kind,), *args)
-    static = cal._Static(transforms=(kind,), loss="l2", solvers=())
-    back = np.asarray(cal._to_natural(u, static, *args))
+    u = _transforms.from_natural(p, (kind,), *args)
+    back = np.asarray(_transforms.to_natural(u, (kind,), *args))
     np.testing.assert_allclose(back, p, rtol=1e-12)
 
 
 def test_robust_losses_match_l2_for_small_residuals_and_grow_slower():
     r = np.array([1e-4, 0.05, 1.0, 10.0])
-    l2 = np.asarray(cal._rho(r, "l2", 0.1))
-    huber = np.asarray(cal._rho(r, "huber", 0.1))
-    cauchy = np.asarray(cal._rho(r, "cauchy", 0.1))
+    l2 = np.asarray(_problem.rho(r, "l2", 0.1))
+    huber = np.asarray(_problem.rho(r, "huber", 0.1))
+    cauchy = np.asarray(_problem.rho(r, "cauchy", 0.1))
     np.testing.assert_allclose(huber[:2], l2[:2])
     np.testing.assert_allclose(cauchy[0], l2[0], rtol=1e-6)
     np.testing.assert_allclose(huber[2:], 2 * 0.1 * r[2:] - 0.01)
@@ -232,10 +276,22 @@ def study_dir(tmp_path, reference):
     return tmp_path
 
 
+def test_load_study(study_dir):
+    path = _study(study_dir, fit='[fit.bounds]\n"damping.cx" = [1.0, "inf"]')
+    study = mj.load_study(path)
+    assert isinstance(study, mj.Study) and study.path == path
+    assert study.options == {"parameters": FITTED, "optimizer": "lbfgs", "steps": 3,
+                             "bounds": {"damping.cx": [1.0, math.inf]}}  # fmt: skip
+    (ref,) = study.references
+    assert ref.config == study_dir / "run.toml" and ref.data == study_dir / "data.csv"
+    with pytest.raises(mj.ConfigError, match=r"study.toml: unknown key fit.stepz \(did you"):
+        mj.load_study(_study(study_dir, fit="stepz = 3"))
+
+
 def test_cli_writes_fit_json(study_dir, recovery, capsys):
     study = _study(study_dir)
     out = study_dir / "out"
-    assert mj._cli.main(["calibrate", str(study), "--out", str(out), "--quiet"]) == 0
+    assert mj.cli.main(["calibrate", str(study), "--out", str(out), "--quiet"]) == 0
     doc = json.loads((out / "fit.json").read_text())
     for key in (
         "parameters",
@@ -290,7 +346,7 @@ def test_cli_bad_input_exit_2_writes_nothing(study_dir, reference, capsys):
     for label, case in _bad_cases(study_dir, reference).items():
         study = _study(study_dir, **case)
         out = study_dir / f"out_{label.replace(' ', '_')}"
-        code = mj._cli.main(["calibrate", str(study), "--out", str(out), "--quiet"])
+        code = mj.cli.main(["calibrate", str(study), "--out", str(out), "--quiet"])
         err = capsys.readouterr().err.strip()
         assert code == 2, (label, err)
         assert not out.exists(), label

@@ -1,13 +1,19 @@
-"""`mole-jax simulate` end to end: files, columns, summary, atomicity."""
+"""The ``mole-jax`` command line: `mole-jax simulate` end to end (files, columns, summary,
+atomicity), the output options shared by every command (checked before any work), plan
+warnings on the console, and `plot_sweep` for few and many members."""
 
 import csv
 import json
+import textwrap
 
 import numpy as np
 import pytest
 
 import mole_jax as mj
-from mole_jax._cli import main
+from mole_jax.cli import COMMANDS, build_parser, main
+
+#: A one-second open-loop run: the cheapest real simulation.
+QUICK = "[drive]\nthrust = 5.0\nduration = 1.0\n"
 
 
 @pytest.fixture(scope="module")
@@ -15,6 +21,13 @@ def default_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("cli") / "default"
     assert main(["simulate", "--out", str(out), "--quiet"]) == 0
     return out
+
+
+@pytest.fixture
+def quick_config(tmp_path):
+    config = tmp_path / "quick.toml"
+    config.write_text(QUICK)
+    return config
 
 
 def test_default_run_files(default_run, capsys):
@@ -52,6 +65,15 @@ def test_summary(default_run):
     assert s["columns"]["P"] == "N"
 
 
+def test_summary_defines_every_metric(default_run):
+    s = json.loads((default_run / "summary.json").read_text())
+    defs = s["metric_definitions"]
+    assert set(defs) == set(s["metrics"])
+    assert "|F/P|" in defs["max_F_over_P"] and defs["max_F_over_P"].endswith(", 1")
+    assert defs["rms_error"].split(";")[0].endswith(", m") and "J" in defs["work"]
+    assert s["warnings"] == []  # Table 2's plan holds its tangent to the total depth
+
+
 def test_open_loop_run_leaves_ref_columns_empty(tmp_path):
     config = tmp_path / "pen.toml"
     config.write_text('gravity = "earth"\n[drive]\nthrust_bar = 30.0\nduration = 20.0\n')
@@ -66,13 +88,209 @@ def test_open_loop_run_leaves_ref_columns_empty(tmp_path):
     assert s["mode"] == "open_loop" and s["metrics"]["rms_error"] is None
 
 
-def test_existing_out_dir_is_updated_in_place(tmp_path):
-    config = tmp_path / "pen.toml"
-    config.write_text("[drive]\nthrust = 5.0\nduration = 5.0\n")
+def test_force_updates_in_place_and_keeps_other_files(tmp_path, quick_config):
     out = tmp_path / "out"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    assert main(["simulate", str(config), "--out", str(out), "--quiet"]) == 0
+    (out / "trajectory.csv").write_text("an old run\n")
+    (out / "notes").mkdir()
+    (out / "notes" / "a.txt").write_text("also mine")
+    assert main(["simulate", str(quick_config), "--out", str(out), "--force", "--quiet"]) == 0
     assert (out / "keep.txt").read_text() == "mine"
-    assert (out / "trajectory.csv").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "pen.toml"]
+    assert (out / "notes" / "a.txt").read_text() == "also mine"
+    assert (out / "trajectory.csv").read_text().startswith("t,x,y,")
+    assert {p.name for p in out.iterdir()} == {
+        "keep.txt", "notes", "trajectory.csv", "summary.json", "trajectory.png",
+    }  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "quick.toml"]
+
+
+def test_empty_existing_folder_needs_no_force(tmp_path, quick_config):
+    out = tmp_path / "out"
+    out.mkdir()
+    assert main(["simulate", str(quick_config), "--out", str(out), "--quiet"]) == 0
+    assert (out / "summary.json").is_file()
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Make every load/compute entry point of the commands fail the test if called."""
+
+    def called(*args, **kwargs):
+        pytest.fail("the command started work before checking --out")
+
+    import mole_jax._calibrate
+    import mole_jax._config
+    import mole_jax._run
+    import mole_jax._sweep
+
+    for module, name in [
+        (mole_jax._config, "load_run"),
+        (mole_jax._run, "run"),
+        (mole_jax._sweep, "load_sweep"),
+        (mole_jax._sweep, "prepare"),
+        (mole_jax._calibrate, "load_study"),
+        (mole_jax._calibrate, "calibrate"),
+    ]:
+        monkeypatch.setattr(module, name, called, raising=False)
+
+
+def _inputs(tmp_path, quick_config):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(QUICK + '[sweep]\n"drive.thrust" = [1.0, 2.0]\n')
+    study = tmp_path / "study.toml"
+    study.write_text('[fit]\nparameters = ["damping.cx"]\n[[reference]]\ndata = "d.csv"\n')
+    return {"simulate": [str(quick_config)], "sweep": [str(sweep)], "calibrate": [str(study)]}
+
+
+@pytest.mark.parametrize("command", ["simulate", "sweep", "calibrate"])
+def test_out_is_a_file(tmp_path, capsys, quick_config, no_work, command):
+    out = tmp_path / "results.txt"
+    out.write_text("not a folder")
+    argv = [command, *_inputs(tmp_path, quick_config)[command], "--out", str(out), "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"mole-jax {command}: error: --out {out}") and "file" in err
+    assert out.read_text() == "not a folder"
+    # Below a file is no better: refused before any work as well.
+    assert main([command, *argv[1:-3], "--out", str(out / "sub"), "--quiet"]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["simulate", "sweep", "calibrate"])
+def test_out_non_empty_needs_force(tmp_path, capsys, quick_config, no_work, command):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    argv = [command, *_inputs(tmp_path, quick_config)[command], "--out", str(out), "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "not empty" in err and "--force" in err and "keep.txt" in err
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
+
+
+def test_failed_run_writes_nothing_into_existing_folder(tmp_path, capsys, monkeypatch):
+    import mole_jax._run
+
+    def broken(result, out):
+        (out / "trajectory.csv").write_text("half")
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(mole_jax._run, "write_run", broken)
+    config = tmp_path / "quick.toml"
+    config.write_text(QUICK)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "trajectory.csv").write_text("previous")
+    with pytest.raises(RuntimeError, match="disk full"):
+        main(["simulate", str(config), "--out", str(out), "--force", "--quiet"])
+    assert [p.name for p in out.iterdir()] == ["trajectory.csv"]
+    assert (out / "trajectory.csv").read_text() == "previous"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "quick.toml"]
+
+
+def test_plan_overshoot_warning_on_stderr(tmp_path, capsys):
+    # R_s = 300 m, 3 deg: the arc ends at 2 + 300 sin 3 deg = 17.7 m, below total_depth
+    # 10 m. plan.duration = 1 s keeps the run short.
+    config = tmp_path / "overshoot.toml"
+    config.write_text("[plan]\nradius = 300.0\nduration = 1.0\n")
+    out = tmp_path / "out"
+    assert main(["simulate", str(config), "--out", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    (line,) = [w for w in err.splitlines() if w.startswith("warning: ")]
+    assert "plan.total_depth (10 m)" in line and "17.7" in line
+    s = json.loads((out / "summary.json").read_text())
+    assert s["warnings"] == [line.removeprefix("warning: ")]
+    assert s["configuration"]["plan"]["warnings"] == s["warnings"]
+
+
+def test_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for command in COMMANDS:
+        assert f"    {command} " in text, command
+    assert "SI" in text and "deg/30 m" in text
+    assert "MODEL.md" not in text and "INTERFACE.md" not in text
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for command, p in sub.choices.items():
+        help_text = p.format_help()
+        assert "MODEL.md" not in help_text and "INTERFACE.md" not in help_text
+        if command != "config":
+            assert "--force" in help_text and "--quiet" in help_text, command
+
+
+def test_config_prints_toml(capsys):
+    import tomllib
+
+    import mole_jax._config
+
+    if not hasattr(mole_jax._config, "default_config_toml"):
+        pytest.skip("default_config_toml is not there yet")
+    assert main(["config"]) == 0
+    raw = tomllib.loads(capsys.readouterr().out)
+    assert "plan" in raw and "solver" in raw
+
+
+def test_interrupt_writes_nothing(tmp_path, capsys, monkeypatch, quick_config):
+    import mole_jax._run
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mole_jax._run, "run", interrupted)
+    out = tmp_path / "out"
+    assert main(["simulate", str(quick_config), "--out", str(out), "--quiet"]) == 130
+    assert "interrupted; nothing written" in capsys.readouterr().err
+    assert not out.exists()
+
+
+# --------------------------------------------------------------------------------------
+# plot_sweep
+# --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sweeps():
+    """Open-loop one-second sweeps of 1 and 20 members (one compiled batch for both)."""
+    base = {"drive": {"duration": 1.0}}
+    one = mj.sweep(base, {"drive.thrust": [5.0]}, num_save=6, chunk_size=1)
+    grid = {"drive.thrust": list(np.linspace(1.0, 20.0, 5)), "robot.a_over_b": [0.5, 1, 2, 4]}
+    many = mj.sweep(base, grid, num_save=6, chunk_size=1)
+    return one, many
+
+
+@pytest.mark.parametrize("which", [0, 1], ids=["1 member", "20 members"])
+def test_plot_sweep_writes_both_pngs(tmp_path, sweeps, which):
+    ds = sweeps[which]
+    assert ds.attrs["num_members"] == (1, 20)[which]
+    assert mj.plot_sweep(ds, tmp_path) == ["sweep_depth.png", "sweep_metrics.png"]
+    for name in ("sweep_depth.png", "sweep_metrics.png"):
+        assert (tmp_path / name).stat().st_size > 20_000, name
+
+
+def test_plot_sweep_cli_example(tmp_path, capsys):
+    f = tmp_path / "sweep.toml"
+    f.write_text(
+        textwrap.dedent(
+            """
+            [drive]
+            duration = 1.0
+            [sweep]
+            num_save = 6
+            chunk_size = 1
+            "drive.thrust" = [2.0, 4.0, 8.0]
+            """
+        )
+    )
+    out = tmp_path / "out"
+    assert main(["sweep", str(f), "--out", str(out), "--quiet"]) == 0
+    assert {p.name for p in out.iterdir()} == {
+        "sweep.nc", "summary.csv", "sweep_depth.png", "sweep_metrics.png",
+    }  # fmt: skip
+    assert "wrote" in capsys.readouterr().out

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import mole_jax as mj
-from mole_jax._cli import main
+from mole_jax.cli import main
 
 BAD = [
     ({"robot": {"mas": 1.0}}, r"unknown key robot\.mas \(did you mean robot\.mass\?\)"),
@@ -128,8 +128,15 @@ def test_defaults_and_derived_keys():
     default = mj.load_run(None)
     assert default.tracking and default.resolved["gravity"] == "moon"
     assert default.duration == pytest.approx(10.006193 / 0.002, rel=1e-6)
+    # Default output interval: t1/10, but at most 1,000 intervals (a Table 2 run would
+    # otherwise write 25,000 rows): 1,001 rows here, t1/10 for a 60 s open-loop run.
     t1 = 2 * np.pi * np.sqrt(1.0 / 10.0)
-    assert default.ts[1] == pytest.approx(t1 / 10, rel=1e-3)  # default save interval t1/10
+    assert len(default.ts) == 1001
+    assert default.ts[1] == pytest.approx(default.duration / 1000, rel=1e-12)
+    short = mj.load_run({"drive": {"thrust": 1.0}})
+    assert short.ts[1] == pytest.approx(t1 / 10, rel=1e-3)
+    fine = mj.load_run({"solver": {"save_interval": t1 / 10}})
+    assert len(fine.ts) == 25_182
     with pytest.raises(mj.ConfigError, match="plan.radius or plan.dls"):
         mj.load_run({"plan": {"dls": 3.0, "radius": 10.0}})
     with pytest.raises(mj.ConfigError, match="soil.k2 or soil.k2_over_k1"):

@@ -1,11 +1,23 @@
-"""``mole-jax figures``: one cheap figure end to end (the claims are tested in
-test_sweep.py on small sweeps; the full command takes about two minutes)."""
+"""``mole-jax figures`` and `mole_jax.paper`: one cheap figure end to end, under its own
+reading and under every reading (the claims themselves are tested in test_sweep.py on
+small sweeps; the full command takes a few minutes)."""
 
 import json
 
 import pytest
 
-from mole_jax._cli import main
+from mole_jax.cli import main
+from mole_jax.paper import (
+    DEFAULT_READING,
+    FIGURES,
+    READINGS,
+    FigureResult,
+    FigureSpec,
+    Finding,
+    render_markdown,
+    render_matrix,
+    write_figures,
+)
 
 
 def test_figures_cli_one_figure(tmp_path, capsys):
@@ -32,6 +44,70 @@ def test_figures_cli_unknown_figure(tmp_path, capsys):
 
 @pytest.mark.parametrize("name", ["8", "14-15", "22"])
 def test_figure_registry(name):
-    from mole_jax._figures import FIGURES
+    assert isinstance(FIGURES[name], FigureSpec)
+    assert FIGURES[name].number == name
 
-    assert callable(FIGURES[name])
+
+def test_readings_map(tmp_path):
+    """Fig. 11 under every reading: each finding names all eight readings (open loop:
+    the lateral ones share the independent runs), and the default reading's verdict is the
+    figure's own."""
+    (res,) = write_figures(tmp_path, only=["11"], readings="all")
+    names = {r.name for r in READINGS}
+    assert len(names) == 8 and "incremental/independent/paper" in names
+    assert res.reading == DEFAULT_READING.name and res.fixed == {"actuation": "n/a: open loop"}
+    assert set(res.seconds) == {r.name for r in READINGS if r.actuation == "independent"}
+    for f in res.findings:
+        assert set(f.readings) == names
+        assert f.readings[DEFAULT_READING.name] == f.verdict
+        for r in READINGS:  # actuation does not enter an open-loop run
+            assert f.readings[r.name] == f.readings[r.name.replace("lateral", "independent")]
+    (fig,) = json.loads((tmp_path / "figures.json").read_text())
+    assert set(fig["findings"][0]["readings"]) == names
+    assert "## Readings" in (tmp_path / "figures.md").read_text()
+
+
+def test_unknown_readings(tmp_path):
+    with pytest.raises(ValueError, match="did you mean 'all'"):
+        write_figures(tmp_path, only=["11"], readings="al")
+    with pytest.raises(ValueError, match="memory must be one of"):
+        write_figures(tmp_path, only=["11"], readings=["soft/independent/paper"])
+
+
+def _fake_results():
+    """Every figure's claims, with made-up verdicts, as the runner would report them."""
+    results = []
+    for spec in FIGURES.values():
+        findings = [
+            Finding(c.claim, "numbers", "reproduced", {r.name: "partly" for r in READINGS})
+            for c in spec.checks
+        ]
+        results.append(
+            FigureResult(
+                spec.number,
+                spec.title,
+                list(spec.plots),
+                spec.setup,
+                findings,
+                reading=spec.reading.name,
+                fixed=dict(spec.fixed),
+                reading_note=spec.reading_note,
+            )
+        )
+    return results
+
+
+def test_matrix_lists_every_claim_once():
+    results = _fake_results()
+    matrix = render_matrix(results, READINGS)
+    rows = [line for line in matrix.splitlines() if line.startswith("| ") and "." in line[:9]]
+    claims = [(r.number, k, f.claim) for r in results for k, f in enumerate(r.findings, 1)]
+    assert len(claims) == 25 and len(rows) == 25
+    for number, k, claim in claims:
+        assert sum(line.startswith(f"| {number}.{k} ") for line in rows) == 1
+        assert sum(claim[:60].replace("|", "/") in line for line in rows) == 1
+    # one column per reading, and the counts per reading
+    assert rows[0].count("|") == len(READINGS) + 2
+    assert "| partly | " + " | ".join(["25"] * 8) + " |" in matrix
+    md = render_markdown(results, 1.0, readings=READINGS)
+    assert md.count(matrix.rstrip("\n")) == 1 and "Fig. 18: its own reading" in md

@@ -18,7 +18,7 @@ import xarray as xr
 
 import mole_jax
 from mole_jax import _sweep
-from mole_jax._cli import main
+from mole_jax.cli import main
 
 NUM_SAVE = 201
 CHUNK = 4
@@ -114,7 +114,7 @@ def test_members_equal_single_runs():
             member = ds.isel({"plan.radius": i, "plan.speed": j})
             for c in (*mole_jax.TRAJECTORY_COLUMNS, *mole_jax.EXTRA_COLUMNS):
                 _close(member[c].values, single[c], rel=1e-6)
-            m = _sweep._member_metrics(single)
+            m = _sweep.member_metrics(single)
             for k in ("max_Rc_over_R", "max_F_over_P", "rms_error", "final_theta", "max_P"):
                 assert float(member[k]) == pytest.approx(m[k], rel=1e-6), k
             assert float(member["total_work"]) == pytest.approx(m["work"], rel=1e-9)
@@ -131,8 +131,11 @@ def test_zip_is_the_diagonal_and_grid_the_product(grid):
         _close(z["x"].values[k], g["x"].values, rel=1e-9)
         _close(z["Rc_over_R"].values[k], g["Rc_over_R"].values, rel=1e-9)
     # Grid order: the last key varies fastest.
-    values = _sweep._member_values(_sweep.SweepSpec({}, {"a.b": [1, 2], "c.d": [3, 4]}))
-    assert [tuple(v.values()) for v in values] == [(1, 3), (1, 4), (2, 3), (2, 4)]
+    spec = _sweep.SweepSpec({}, {"a.b": [1, 2], "c.d": [3, 4]})
+    columns = spec.columns()
+    pairs = list(zip(columns["a.b"], columns["c.d"], strict=True))
+    assert pairs == [(1, 3), (1, 4), (2, 3), (2, 4)]
+    assert [tuple(spec.member_values(i).values()) for i in range(4)] == pairs
 
 
 def test_derived_and_list_keys_are_sweepable():
@@ -146,12 +149,12 @@ def test_derived_and_list_keys_are_sweepable():
         },
     )
     assert sw.size == 12
-    c = sw.configs[-1]
+    c = sw.member(-1)
     assert c.resolved["gravity"] == 3.71
     assert c.resolved["soil"]["k1"] == [1.0, 50.0, 1.0]
     assert c.resolved["soil"]["k2"] == [0.5, 25.0, 0.5]  # k2_over_k1 replaced the base's k2
     assert c.resolved["plan"]["radius"] == pytest.approx(30 * 180 / np.pi / 20.0)
-    d = _sweep.prepare({"drive": {"thrust": 10.0}}, {"drive.thrust_bar": [5.0]}).configs[0]
+    d = _sweep.prepare({"drive": {"thrust": 10.0}}, {"drive.thrust_bar": [5.0]}).member(0)
     assert d.resolved["drive"]["thrust"] == pytest.approx(50.0)  # Pbar k1 L_B
 
 
@@ -198,11 +201,32 @@ def test_chunking_and_memory_reporting(grid):
         chunk_size=CHUNK,
     )
     assert sw.num_chunks == 3 and sw.bytes_per_member == mem["bytes_per_member"]
-    seen = []
-    ds = sw.run(lambda c, n, d, m, t: seen.append((c, n, d, m)))
-    assert seen[-1] == (3, 3, 9, 9) and [s[0] for s in seen] == [0, 1, 2, 3]
+    meter = _Recorder()
+    ds = sw.run(meter)
+    assert ("init", "sweep of 9 members", 3) in meter.events
+    assert [e[1] for e in meter.events if e[0] == "step"] == [1, 2, 3]
     assert set(ds["status"].values) == {"ok"}
-    assert json.loads(ds.attrs["timing"])["compile_s"] < 1.0  # reused the compiled chunk
+    # Same structure, same chunk: the compiled chunk is reused, not compiled again.
+    assert ("init", "reusing the compiled batched solver", None) in meter.events
+
+
+class _Recorder(mole_jax.AbstractProgressMeter):
+    """A progress meter that records what it is told."""
+
+    def __init__(self):
+        self.events = []
+
+    def init(self, label, total=None, unit=""):
+        self.events.append(("init", label, total))
+
+    def step(self, done, info=""):
+        self.events.append(("step", done))
+
+    def close(self, info=""):
+        self.events.append(("close",))
+
+    def message(self, text):
+        self.events.append(("message", text))
 
 
 def test_two_cpu_devices_equal_one(grid, tmp_path):
@@ -377,7 +401,7 @@ def test_cli_sweep_writes_dataset_csv_and_plots(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["sweep", str(f), "--out", str(out)]) == 0
     cap = capsys.readouterr()
-    assert "chunk 1/1" in cap.err
+    assert "1/1 chunks" in cap.err
     assert {p.name for p in out.iterdir()} >= {
         "sweep.nc",
         "summary.csv",

@@ -1,7 +1,9 @@
-"""``mole-jax figures [--out DIR]``."""
+"""``mole-jax figures [--only FIG ...] [--out DIR] [--force] [--quiet]``: the paper's
+figures, regenerated, and its claims checked."""
 
 import argparse
-import pathlib
+
+from ._output import add_output_arguments, resolve_output
 
 _HELP = """\
 Regenerate the paper's Figures 8-12, 14-15 and 16-22 from the model, each figure's
@@ -12,6 +14,9 @@ model gives (the deciding numbers) and whether it reproduces the claim; figures.
 holds the same. Takes a few minutes on two CPU cores (about eight compilations).
 """
 
+#: Arguments of this command that are not passed on to `mole_jax.paper.write_figures`.
+_OWN = ("command", "func", "out", "force", "quiet", "only")
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
@@ -21,25 +26,18 @@ def add_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "--out",
-        type=pathlib.Path,
-        metavar="DIR",
-        help="output folder (default: a new folder under ./mole-out/)",
-    )
-    p.add_argument(
         "--only",
         nargs="+",
         metavar="FIG",
         help="only these figures (names: 8 9 10 11 12 14-15 16-17 18 19 20 21 22)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress output")
+    add_output_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from ._config import ConfigError
-    from ._figures import FIGURES, write_figures
-    from ._io import atomic_dir, default_out_dir
+    from .._errors import ConfigError
+    from ..paper import FIGURES, write_figures
 
     only = args.only
     if only:
@@ -48,15 +46,18 @@ def run(args) -> int:
             raise ConfigError(
                 f"--only: unknown figure {bad[0]!r}; choose from {', '.join(FIGURES)}"
             )
-    out = args.out or default_out_dir("figures")
-    with atomic_dir(out) as stage:
-        results = write_figures(stage, only=only, quiet=args.quiet)
+    output = resolve_output(args, "figures")
+    # Options added to the parser later (e.g. --readings) go to write_figures by name.
+    extra = {k: v for k, v in vars(args).items() if k not in _OWN}
+    with output.stage(announce=False) as stage:
+        results = write_figures(stage, only=only, progress=output.meter, **extra)
+
     n_find = sum(len(r.findings) for r in results)
     counts = {}
     for r in results:
         for f in r.findings:
             counts[f.verdict] = counts.get(f.verdict, 0) + 1
     summary = ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
-    print(f"wrote {out}/ ({len(results)} figures, figures.md)")
+    print(f"wrote {output.path}/ ({len(results)} figures, figures.md)")
     print(f"  {n_find} claims checked: {summary}")
     return 0

@@ -1,18 +1,23 @@
-"""``mole-jax simulate [CONFIG.toml] [--out DIR]``."""
+"""``mole-jax simulate [CONFIG.toml] [--out DIR] [--force] [--quiet]``: one run."""
 
 import argparse
 import pathlib
+import sys
+
+from ._output import add_output_arguments, resolve_output
 
 _HELP = """\
-Simulate one run. CONFIG.toml is a run configuration (INTERFACE.md): [robot], [soil],
-[damping], and either [drive] (open loop: thrust, lateral force, torque) or
+Simulate one run. CONFIG.toml is a run configuration (docs/configuration.md): [robot],
+[soil], [damping], and either [drive] (open loop: thrust, lateral force, torque) or
 [control] + [plan] (PD tracking of a dogleg plan), and [solver]. With no CONFIG it runs
 the paper's Table 2 tracking case on the Moon (kick-off 2 m, R_s = 100 m, 3 deg, total
 depth 10 m, 2 mm/s; about 5,000 s simulated).
 
 Writes into --out: trajectory.csv (one row per saved time; SI units, listed in
 summary.json), summary.json (resolved configuration, solver statistics, headline
-figures) and trajectory.png (trajectory against plan, F/P and Rc/R along depth).
+figures and what each means, warnings) and trajectory.png (trajectory against plan, F/P
+and Rc/R along depth). Warnings about the plan (e.g. a total depth reached within the
+arc) are printed on stderr as "warning: ...".
 """
 
 
@@ -30,34 +35,29 @@ def add_parser(sub) -> None:
         metavar="CONFIG.toml",
         help="run configuration (default: Table 2 tracking on the Moon)",
     )
-    p.add_argument(
-        "--out",
-        type=pathlib.Path,
-        metavar="DIR",
-        help="output folder (default: a new folder under ./mole-out/)",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress output")
+    add_output_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from ._config import load_run
-    from ._io import atomic_dir, default_out_dir
-    from ._progress import phase
-    from ._run import run as run_config, write_run
-    from ._simulate import SimulationError
+    from .._config import load_run
+    from .._run import plan_warnings, run as run_config, write_run
+    from .._simulate import SimulationError
 
+    output = resolve_output(args, "simulate")
     config = load_run(args.config)
+    for w in plan_warnings(config):
+        print(f"warning: {w}", file=sys.stderr)
     try:
-        result = run_config(config, quiet=args.quiet)
+        result = run_config(config, progress=output.meter)
     except SimulationError as e:
         raise SimulationError(f"{args.config or 'default run'}: {e}") from None
-    out = args.out or default_out_dir("simulate")
-    with phase(f"writing {out}", quiet=args.quiet), atomic_dir(out) as stage:
+    with output.stage() as stage:
         write_run(result, stage)
+
     m = result.summary["metrics"]
     s = result.summary["solver"]
-    print(f"wrote {out}/ (trajectory.csv, summary.json, trajectory.png)")
+    print(f"wrote {output.path}/ (trajectory.csv, summary.json, trajectory.png)")
     line = (
         f"  final depth {m['final_x']:.4g} m, y {m['final_y']:.4g} m, "
         f"theta {m['final_theta_deg']:.4g} deg"

@@ -1,0 +1,232 @@
+"""Reference trajectories: reading them (`read_reference_csv`), describing them
+(`Reference`) and preparing them for the loss (`prepare_reference`).
+
+A reference ``r`` holds channels ``c`` (any of ``x, y, theta, P, F, M``; m, m, rad, N, N,
+N m) at its own times ``t_i`` (s), which become the solve's save times (the run's duration
+is the last one). Each channel has a scale ``s_rc`` (default: the standard deviation of its
+values in the reference), by which its residuals are divided. Open-loop references give
+``P, F, M`` as inputs, not predictions: those channels are not fitted there (with a
+warning).
+"""
+
+import csv
+import dataclasses
+import math
+import pathlib
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .._config import RunConfig, load_run, read_toml
+from .._errors import ConfigError
+from ._checks import check_positive
+
+#: Channels a reference may hold, in order, and their units.
+CHANNELS = ("x", "y", "theta", "P", "F", "M")
+CHANNEL_UNITS = {"x": "m", "y": "m", "theta": "rad", "P": "N", "F": "N", "M": "N m"}
+_INPUTS = ("P", "F", "M")  # inputs, not predictions, of an open-loop run
+
+
+def read_reference_csv(path: str | pathlib.Path) -> dict[str, np.ndarray]:
+    """Read a reference trajectory: a CSV with a header row, column ``t`` (s) and any of
+    ``x, y, theta, P, F, M`` (SI). Other columns are ignored (a ``trajectory.csv``
+    written by ``mole-jax simulate`` works as it is). Raises `ConfigError` naming the
+    file on unreadable files, missing ``t``, no usable column or non-numeric values."""
+    path = pathlib.Path(path)
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(
+            f"{path}: cannot read data file ({getattr(e, 'strerror', None) or e})"
+        ) from None
+    except csv.Error as e:
+        raise ConfigError(f"{path}: not a CSV file ({e})") from None
+    rows = [r for r in rows if r and any(c.strip() for c in r)]
+    if not rows:
+        raise ConfigError(f"{path}: empty data file")
+    header = [h.strip() for h in rows[0]]
+    if "t" not in header:
+        raise ConfigError(f"{path}: no column 't' (header: {', '.join(header)})")
+    used = [c for c in ("t", *CHANNELS) if c in header]
+    if len(used) == 1:
+        raise ConfigError(f"{path}: no usable column: need any of {', '.join(CHANNELS)} besides t")
+    out = {name: _column(path, rows, header.index(name), name) for name in used}
+    if out["t"].size == 0:
+        raise ConfigError(f"{path}: no data rows")
+    return out
+
+
+def _column(path: pathlib.Path, rows: list[list[str]], j: int, name: str) -> np.ndarray:
+    """Column ``j`` of the data rows as floats (empty cells are NaN)."""
+    values = []
+    for i, row in enumerate(rows[1:], start=2):
+        cell = row[j].strip() if j < len(row) else ""
+        try:
+            values.append(float(cell) if cell else math.nan)
+        except ValueError:
+            raise ConfigError(f"{path}: line {i}, column {name}: not a number: {cell!r}") from None
+    return np.asarray(values, dtype=float)
+
+
+@dataclasses.dataclass
+class Reference:
+    """One reference trajectory and the run configuration that should reproduce it.
+
+    **Arguments:**
+
+    - `config`: the run configuration (TOML path, dict in the schema of
+      ``docs/configuration.md``, or None for Table 2); its values are the starting
+      guesses.
+    - `data`: a CSV path (`read_reference_csv`) or a dict with ``"t"`` (s) and any of
+      ``x, y, theta, P, F, M`` (SI), 1-D arrays of equal length.
+    - `weight`: ``w_r`` (default 1).
+    - `name`: for messages and plots (default: the data file's stem or ``ref<i>``).
+    - `channels`: restrict the channels used (default: all present).
+    - `scales`: per-channel scale ``s_rc`` in channel units (default: the channel's
+      standard deviation in the reference).
+    """
+
+    config: Any
+    data: Any
+    weight: float = 1.0
+    name: str | None = None
+    channels: Sequence[str] | None = None
+    scales: dict[str, float] | None = None
+
+
+@dataclasses.dataclass
+class PreparedReference:
+    """A validated reference: its run, and its data as ``(n, 6)`` arrays over `CHANNELS`
+    (``obs`` is 0 and ``mask`` 0 where a channel is unused; ``scale`` is 1 there)."""
+
+    name: str
+    run: RunConfig
+    raw: dict  # the run configuration as given (for the ties of its defaults)
+    ts: np.ndarray  # (n,) s
+    obs: np.ndarray  # (n, 6)
+    mask: np.ndarray  # (n, 6), 0/1
+    scale: np.ndarray  # (6,)
+    weight: float
+    channels: tuple[str, ...]
+
+
+def prepare_reference(ref: Reference, i: int, warnings: list[str]) -> PreparedReference:
+    """Validate reference ``i`` (`ConfigError` naming it) and stack its channels."""
+    raw, run = _run(ref.config, i)
+    data, where, default_name = _data(ref.data, i)
+    name = ref.name or default_name
+    t = _times(data, where)
+    present = _channels(ref.channels, data, run.tracking, where, name, warnings)
+    _check_columns(data, present, t, where)
+    check_positive(f"reference {name}: weight", ref.weight, finite=True)
+    scales = _user_scales(ref.scales, name)
+    obs, mask, scale = _stack(data, present, scales, t.size, where)
+    return PreparedReference(name, run, raw, t, obs, mask, scale, float(ref.weight),
+                             tuple(present))  # fmt: skip
+
+
+def _run(source: Any, i: int) -> tuple[dict, RunConfig]:
+    if isinstance(source, str | pathlib.Path):
+        raw, label = read_toml(source), str(source)
+    elif isinstance(source, dict):
+        raw, label = source, "config"
+    elif source is None:
+        raw, label = {}, "default"
+    else:
+        raise ConfigError(f"reference {i}: config must be a path, a dict or None, got {source!r}")
+    return raw, load_run(raw, name=label)
+
+
+def _data(source: Any, i: int) -> tuple[dict[str, np.ndarray], str, str]:
+    """The data's columns, how messages name them, and the reference's default name."""
+    if isinstance(source, str | pathlib.Path):
+        return read_reference_csv(source), str(source), pathlib.Path(source).stem
+    if isinstance(source, dict):
+        data = {k: np.asarray(v, dtype=float) for k, v in source.items()}
+        return data, f"reference {i} data", f"ref{i}"
+    raise ConfigError(f"reference {i}: data must be a CSV path or a dict of arrays")
+
+
+def _times(data: dict, where: str) -> np.ndarray:
+    if "t" not in data:
+        raise ConfigError(f"{where}: no column 't'")
+    t = np.asarray(data["t"], dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ConfigError(f"{where}: column t must hold at least 2 times")
+    return t
+
+
+def _channels(requested, data: dict, tracking: bool, where: str, name: str,
+              warnings: list[str]) -> list[str]:  # fmt: skip
+    """The fitted channels: those requested (default: all present), less an open-loop
+    run's inputs."""
+    present = [c for c in CHANNELS if c in data]
+    if requested is not None:
+        for c in requested:
+            if c not in CHANNELS:
+                raise ConfigError(
+                    f"{where}: channels: unknown channel {c!r}; allowed: {', '.join(CHANNELS)}"
+                )
+            if c not in data:
+                raise ConfigError(f"{where}: channels: {c!r} is not in the data")
+        present = [c for c in CHANNELS if c in requested]
+    inputs = [] if tracking else [c for c in present if c in _INPUTS]
+    if inputs:
+        warnings.append(
+            f"reference {name}: open-loop run: {', '.join(inputs)} are inputs, not "
+            "predictions; those channels are not fitted"
+        )
+        present = [c for c in present if c not in inputs]
+    if not present:
+        raise ConfigError(f"{where}: no usable column: need any of {', '.join(CHANNELS)}")
+    return present
+
+
+def _check_columns(data: dict, present: list[str], t: np.ndarray, where: str) -> None:
+    """Every used column matches ``t``, is finite; ``t`` is increasing from >= 0."""
+    for c in ("t", *present):
+        v = np.asarray(data[c], dtype=float)
+        if v.shape != t.shape:
+            raise ConfigError(f"{where}: column {c} has {v.size} values, t has {t.size}")
+        bad = ~np.isfinite(v)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise ConfigError(
+                f"{where}: column {c} has NaN or missing values (first at row {k + 1})"
+            )
+    if not np.all(np.diff(t) > 0):
+        k = int(np.argmax(~(np.diff(t) > 0)))
+        raise ConfigError(
+            f"{where}: column t must be strictly increasing "
+            f"(row {k + 2}: {t[k + 1]:g} after {t[k]:g})"
+        )
+    if t[0] < 0:
+        raise ConfigError(f"{where}: column t must be >= 0 (the run starts at t = 0)")
+
+
+def _user_scales(scales: dict | None, name: str) -> dict[str, float]:
+    scales = dict(scales or {})
+    for c, s in scales.items():
+        if c not in CHANNELS:
+            raise ConfigError(f"reference {name}: scale: unknown channel {c!r}")
+        check_positive(f"reference {name}: scale.{c}", s, finite=True)
+    return scales
+
+
+def _stack(data: dict, present: list[str], scales: dict, n: int, where: str):
+    """``(obs, mask, scale)``: the used channels in the columns of `CHANNELS`."""
+    obs, mask, scale = np.zeros((n, 6)), np.zeros((n, 6)), np.ones(6)
+    for j, c in enumerate(CHANNELS):
+        if c not in present:
+            continue
+        v = np.asarray(data[c], dtype=float)
+        s = float(scales.get(c, np.std(v)))
+        if not s > 0:
+            raise ConfigError(
+                f"{where}: column {c} is constant: no default scale; give the reference a "
+                f"scale for {c} or leave the channel out"
+            )
+        obs[:, j], mask[:, j], scale[j] = v, 1.0, s
+    return obs, mask, scale

@@ -1,0 +1,576 @@
+"""Loading run configurations: TOML in the schema of ``docs/configuration.md``.
+
+`load_run` turns a file (or a dict) into a `RunConfig`: a `Model`, the save times and the
+solver settings, plus the fully resolved configuration (every default filled in) for
+``summary.json``. `load_members` does the same for a batch: a base configuration plus
+members' values of some keys (a sweep), validated as arrays and built as one batched
+`Model` with one traced `build_model`, not one load per member.
+
+Both read every fact about a key (name, default, bounds, derived keys) from the registry
+(`mole_jax._config._keys.KEYS`). Every error is a `ConfigError` whose one-line message
+names the file, the key and what is allowed; errors about one member of a batch are
+`MemberError`s that carry the member's index.
+"""
+
+import copy
+import dataclasses
+import math
+import pathlib
+import tomllib
+from typing import Any
+
+import jax
+import numpy as np
+
+from .._errors import ConfigError, check_known
+from .._outputs import scales
+from .._plan import radius_from_dls
+from .._simulate import SolverConfig, save_times
+from . import _values as check
+from ._build import Structure, build_model
+from ._keys import (
+    BY_NAME,
+    DEFAULT_MAX_SAVE_INTERVALS,
+    KEYS,
+    MAX_SAVED_TIMES,
+    SOLVERS,
+    TABLES,
+    TOP_LEVEL,
+    Key,
+    table_keys,
+)
+from ._values import MemberError
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """A validated run: everything `simulate` needs, plus the resolved configuration."""
+
+    name: str
+    model: Any  # Model
+    ts: np.ndarray  # s, save times; ts[-1] is the end of the run
+    solver: SolverConfig
+    resolved: dict  # every key with its value, defaults filled in
+    tracking: bool  # PD tracking (True) or open-loop drive
+    structure: Structure
+
+    @property
+    def duration(self) -> float:
+        return float(self.ts[-1])
+
+
+@dataclasses.dataclass(frozen=True)
+class Members:
+    """A validated batch of runs of one structure (a sweep's members).
+
+    ``model`` is one `Model` whose leaves have a leading axis of ``size``; the other
+    arrays are per member. ``resolved`` is member 0's resolved configuration.
+    """
+
+    size: int
+    structure: Structure
+    model: Any  # Model, batched
+    duration: np.ndarray  # s
+    rtol: np.ndarray
+    atol: np.ndarray
+    save_interval: float | None  # s, if the configuration gives one (all members alike)
+    path_length: np.ndarray  # m (NaN for open-loop runs)
+    warnings: list[list[str]]
+    resolved: dict
+    solver: SolverConfig
+
+
+# --------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------
+
+
+def read_toml(path: str | pathlib.Path) -> dict:
+    """Parse a TOML file; unreadable or malformed files are a `ConfigError`."""
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read file ({e.strerror or e})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: invalid TOML: {e}") from None
+
+
+def load_run(
+    source: str | pathlib.Path | dict | None = None, *, name: str | None = None
+) -> RunConfig:
+    """Validate a run configuration and build its `RunConfig`.
+
+    **Arguments:**
+
+    - `source`: a TOML path, an already-parsed dict, or None for the default (the
+      paper's Table 2 tracking case on the Moon).
+    - `name`: names the run in messages (default: the file name, or ``"default"``).
+    """
+    if source is None:
+        raw, label = {}, name or "default"
+    elif isinstance(source, dict):
+        raw, label = copy.deepcopy(source), name or "config"
+    else:
+        raw, label = read_toml(source), name or str(source)
+    try:
+        return _load(raw, None, label)
+    except ConfigError as e:
+        raise ConfigError(f"{label}: {e}") from None
+
+
+def load_members(base: dict, overrides: dict[str, list], *, name: str = "sweep") -> Members:
+    """Validate a base configuration with members' values of some keys, and build the
+    batched model.
+
+    ``overrides`` maps dotted keys to one value per member (all lists of one length);
+    a key replaces its alternative in the base (``plan.dls`` the base's ``plan.radius``).
+    Raises `MemberError` (a `ConfigError`) whose ``member`` names the offending member
+    (None where the fault is not one member's).
+    """
+    sizes = {len(v) for v in overrides.values()}
+    if len(sizes) != 1:
+        raise ConfigError("load_members: every key needs one value per member")
+    return _load(_without_alternatives(base, overrides), overrides, name)
+
+
+def with_values(base: dict, values: dict[str, Any]) -> dict:
+    """``base`` with the dotted keys of ``values`` set, each replacing its alternative
+    (``plan.dls`` the base's ``plan.radius``): one member of a sweep, as a configuration."""
+    raw = _without_alternatives(base, values)
+    for key, value in values.items():
+        table, _, short = key.rpartition(".")
+        target = raw.setdefault(table, {}) if table else raw
+        if not isinstance(target, dict):
+            raise ConfigError(f"{key}: [{table}] is not a table")
+        target[short] = copy.deepcopy(value)
+    return raw
+
+
+def _without_alternatives(base: dict, overrides: dict) -> dict:
+    raw = copy.deepcopy(base)
+    for key in overrides:
+        k = BY_NAME.get(key)
+        if k is None:
+            continue
+        alts = set(k.alternative_of) | {o.name for o in KEYS if key in o.alternative_of}
+        for alt in alts - set(overrides):
+            table, short = alt.split(".", 1)
+            if isinstance(raw.get(table), dict):
+                raw[table].pop(short, None)
+    return raw
+
+
+# --------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------
+
+
+class _Given:
+    """The values a configuration gives, each validated as ``(members or 1, ...)``."""
+
+    def __init__(self, raw: dict, overrides: dict[str, list] | None, soil_model: str):
+        self.raw, self.overrides, self.soil_model = raw, overrides or {}, soil_model
+        self.values: dict[str, np.ndarray] = {}
+
+    def present(self, name: str) -> bool:
+        if name in self.overrides:
+            return True
+        table, _, short = name.rpartition(".")
+        t = self.raw.get(table, {}) if table else self.raw
+        return isinstance(t, dict) and short in t
+
+    def raw_value(self, name: str):
+        table, _, short = name.rpartition(".")
+        return (self.raw.get(table, {}) if table else self.raw)[short]
+
+    def get(self, key: Key, length: int | None = None) -> np.ndarray:
+        """Validated values of a present key: ``(members, ...)``."""
+        if key.name in self.values:
+            return self.values[key.name]
+        vals = self.overrides.get(key.name)
+        if vals is None:
+            vals = [self.raw_value(key.name)]
+        if key.length == 3:
+            length = 3
+        out = check.numbers(key, vals, is_list=key.is_list(self.soil_model), length=length)
+        self.values[key.name] = out
+        return out
+
+
+def _table(raw: dict, table: str, allowed) -> dict:
+    t = raw.get(table, {})
+    if not isinstance(t, dict):
+        raise ConfigError(f"[{table}] must be a table, got {type(t).__name__}")
+    check_known(t, allowed, prefix=f"{table}.")
+    return t
+
+
+def _structure(raw: dict) -> tuple[Structure, str]:
+    check_known(raw, TOP_LEVEL)
+    soil = _table(raw, "soil", table_keys("soil"))
+    soil_model = check.choice(BY_NAME["soil.model"], soil.get("model", "constant"))
+    check_known(soil, table_keys("soil", soil_model), prefix="soil.")
+    for table in TABLES:
+        if table != "soil":
+            _table(raw, table, table_keys(table))
+    tracking = "drive" not in raw
+    if not tracking and ("control" in raw or "plan" in raw):
+        raise ConfigError(
+            "[drive] (open loop) and [control]/[plan] (PD tracking) are exclusive; give one"
+        )
+
+    def pick(name: str):
+        key = BY_NAME[name]
+        table, short = name.split(".")
+        value = raw.get(table, {}).get(short, key.default)
+        return check.integer(key, value) if key.kind == "integer" else check.choice(key, value)
+
+    structure = Structure(
+        soil_model=soil_model,
+        projection=pick("soil.projection"),
+        memory=pick("soil.memory"),
+        tracking=tracking,
+        actuation=pick("control.actuation"),
+        method=pick("solver.method"),
+        max_steps=pick("solver.max_steps"),
+    )
+    name = raw.get("name")
+    return structure, name
+
+
+def _numeric_keys(structure: Structure):
+    for key in KEYS:
+        if key.kind in ("number", "numbers", "gravity") and key.applies(
+            structure.soil_model, structure.mode
+        ):
+            yield key
+
+
+def _exclusive(given: _Given, structure: Structure) -> None:
+    for key in _numeric_keys(structure):
+        for alt in key.alternative_of:
+            alt_key = BY_NAME[alt]
+            if alt_key.applies(structure.soil_model, structure.mode) and given.present(alt):
+                if given.present(key.name):
+                    unit = f" ({key.unit})" if key.unit not in ("", "1") else ""
+                    raise ConfigError(f"give {alt} or {key.name}{unit}, not both")
+
+
+def _resolve(given: _Given, structure: Structure) -> dict[str, np.ndarray]:
+    """Every primary numeric key's value, ``(members or 1, ...)``: given, derived from
+    another key, or the registry's default."""
+    soil = structure.soil_model
+    v: dict[str, np.ndarray] = {}
+    lists = soil in ("layered", "table")
+    if soil == "layered":
+        for name in ("soil.interfaces", "soil.k1"):
+            if not given.present(name):
+                raise ConfigError(f"soil.model = 'layered' needs {name}")
+        d = given.get(BY_NAME["soil.interfaces"])
+        check.strictly_increasing("soil.interfaces", d)
+        n = d.shape[1] + 1
+        k1 = given.get(BY_NAME["soil.k1"])
+        if k1.shape[1] != n:
+            raise MemberError(
+                f"soil.k1 must have one value per layer: {n} for {n - 1} interfaces, "
+                f"got {k1.shape[1]}"
+            )
+        v["soil.interfaces"] = d
+    elif soil == "table":
+        for name in ("soil.depth", "soil.k1"):
+            if not given.present(name):
+                raise ConfigError(f"soil.model = 'table' needs {name}")
+        d = given.get(BY_NAME["soil.depth"])
+        if d.shape[1] < 2:
+            raise MemberError("soil.depth needs at least 2 depths")
+        check.strictly_increasing("soil.depth", d)
+        n = d.shape[1]
+        given.get(BY_NAME["soil.k1"], length=n)
+        v["soil.depth"] = d
+    for key in _numeric_keys(structure):
+        if key.alternative_of or key.name in v:
+            continue
+        length = n if lists and key.name in ("soil.k1", "soil.k2") else None
+        if given.present(key.name):
+            v[key.name] = given.get(key, length)
+        elif key.default is not None and length is None:
+            v[key.name] = check.numbers(key, [key.default], is_list=key.kind == "numbers")
+    # Derived keys (the registry's alternative_of), then defaults that follow other keys.
+    _derive(given, structure, v)
+    return v
+
+
+def _derive(given: _Given, structure: Structure, v: dict) -> None:
+    soil = structure.soil_model
+    if "damping.cy" not in v:
+        v["damping.cy"] = v["damping.cx"]
+    lateral, axial = ("soil.k2", "soil.k1")
+    if soil == "linear":
+        lateral, axial = ("soil.slope_lateral", "soil.slope_axial")
+    if given.present("soil.k2_over_k1"):
+        ratio = given.get(BY_NAME["soil.k2_over_k1"])
+        v[lateral] = ratio.reshape(-1, *(1,) * (v[axial].ndim - 1)) * v[axial]
+    elif lateral not in v:
+        raise ConfigError(f"soil.model = {soil!r} needs {lateral} (or soil.k2_over_k1)")
+    elif soil in ("layered", "table") and v[lateral].shape[1] != v[axial].shape[1]:
+        raise MemberError(
+            f"{lateral} must have {v[axial].shape[1]} values, got {v[lateral].shape[1]}"
+        )
+    if structure.tracking:
+        if given.present("plan.dls"):
+            v["plan.radius"] = np.asarray(radius_from_dls(given.get(BY_NAME["plan.dls"])))
+        total, kickoff = np.broadcast_arrays(v["plan.total_depth"], v["plan.kickoff_depth"])
+        bad = ~(total > kickoff)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise MemberError(
+                f"plan.total_depth ({total[i]:g} m) must be below plan.kickoff_depth "
+                f"({kickoff[i]:g} m)",
+                i if bad.size > 1 else None,
+            )
+
+
+def _size(v: dict, overrides) -> int:
+    return len(next(iter(overrides.values()))) if overrides else 1
+
+
+def _load(raw: dict, overrides: dict[str, list] | None, label: str):
+    structure, name = _structure(raw)
+    for key in overrides or {}:
+        if key not in BY_NAME:
+            raise ConfigError(f"unknown key {key}")
+    given = _Given(raw, overrides, structure.soil_model)
+    _exclusive(given, structure)
+    v = _resolve(given, structure)
+    size = _size(v, overrides)
+    batched = overrides is not None
+    # Members' arrays broadcast to (size, ...); one run's squeezed to its own shape.
+    if batched:
+        v = {k: np.broadcast_to(a, (size, *a.shape[1:])) for k, a in v.items()}
+        build = jax.vmap(build_model, in_axes=(None, 0))
+        scale = jax.vmap(scales)
+    else:
+        v = {k: a[0] for k, a in v.items()}
+        build, scale = build_model, scales
+    model = build(structure, v)
+    sc = scale(model)
+    if given.present("drive.thrust_bar") or given.present("drive.torque_bar"):
+        v = _drive_bars(given, v, sc, batched)
+        model = build(structure, v)
+    return _finish(raw, given, structure, name, label, v, model, sc, size, batched)
+
+
+def _drive_bars(given: _Given, v: dict, sc, batched: bool) -> dict:
+    """``drive.thrust_bar = P / (k1 L_B)`` and ``drive.torque_bar = tau / G_r``."""
+    v = dict(v)
+    shape = (lambda a: a) if batched else (lambda a: a[0])
+    if given.present("drive.thrust_bar"):
+        pbar = shape(given.get(BY_NAME["drive.thrust_bar"]))
+        k_ref = np.asarray(sc.k1)
+        bad = (pbar != 0) & ~(k_ref > 0)
+        if np.any(bad):
+            raise MemberError(
+                "drive.thrust_bar needs a positive reference stiffness k1; give drive.thrust",
+                int(np.argmax(bad)) if batched else None,
+            )
+        v["drive.thrust"] = pbar * k_ref * np.asarray(v["robot.length"])
+    if given.present("drive.torque_bar"):
+        mbar = shape(given.get(BY_NAME["drive.torque_bar"]))
+        g_r = np.asarray(sc.g_r)
+        bad = (mbar != 0) & ~(g_r > 0)
+        if np.any(bad):
+            raise MemberError(
+                "drive.torque_bar needs a positive torsional stiffness G_r at the start; "
+                "give drive.torque in N m",
+                int(np.argmax(bad)) if batched else None,
+            )
+        v["drive.torque"] = mbar * g_r
+    return v
+
+
+def _finish(raw, given, structure, name, label, v, model, sc, size, batched):
+    solver_t = raw.get("solver", {})
+    tracking = structure.tracking
+    if tracking:
+
+        def lengths(m):
+            return m.driver.plan.length, m.driver.plan.duration
+
+        path_length, duration = map(np.asarray, (jax.vmap(lengths) if batched else lengths)(model))
+        if given.present("plan.duration"):
+            duration = np.broadcast_to(v["plan.duration"], np.shape(duration))
+        warnings = _plan_warnings(v, size, batched)
+    else:
+        duration = np.asarray(v["drive.duration"])
+        path_length = np.full(np.shape(duration), np.nan)
+        warnings = [[] for _ in range(size)]
+    t1 = np.asarray(sc.t1)
+    interval = None
+    if "save_interval" in solver_t:
+        interval = float(
+            check.numbers(
+                BY_NAME["solver.save_interval"], [solver_t["save_interval"]], is_list=False
+            )[0]
+        )
+    resolved = _resolved(
+        raw,
+        given,
+        structure,
+        name,
+        label,
+        v,
+        duration,
+        path_length,
+        warnings,
+        interval,
+        t1,
+        batched,
+    )
+    solver = SolverConfig(
+        solver=SOLVERS[structure.method](),
+        rtol=float(np.ravel(v["solver.rtol"])[0]),
+        atol=float(np.ravel(v["solver.atol"])[0]),
+        max_steps=structure.max_steps,
+    )
+    if batched:
+        return Members(
+            size=size,
+            structure=structure,
+            model=model,
+            duration=duration,
+            rtol=np.asarray(v["solver.rtol"]),
+            atol=np.asarray(v["solver.atol"]),
+            save_interval=interval,
+            path_length=path_length,
+            warnings=warnings,
+            resolved=resolved,
+            solver=solver,
+        )
+    interval = resolved["solver"]["save_interval"]
+    duration = float(duration)
+    if duration / interval > MAX_SAVED_TIMES:
+        raise ConfigError(
+            f"solver.save_interval = {interval:g} s gives {duration / interval:.3g} saved "
+            f"times; use a larger interval (at most {MAX_SAVED_TIMES:.0e} saved times)"
+        )
+    return RunConfig(
+        name=resolved["name"],
+        model=model,
+        ts=save_times(duration, interval),
+        solver=solver,
+        resolved=resolved,
+        tracking=tracking,
+        structure=structure,
+    )
+
+
+def default_save_interval(t1: float, duration: float) -> float:
+    """``t1/10``, but at most `DEFAULT_MAX_SAVE_INTERVALS` intervals over the run."""
+    return max(t1 / 10, duration / DEFAULT_MAX_SAVE_INTERVALS)
+
+
+def _plan_warnings(v: dict, size: int, batched: bool) -> list[list[str]]:
+    kickoff, radius, angle, total = np.broadcast_arrays(
+        *(
+            np.atleast_1d(v[k])
+            for k in ("plan.kickoff_depth", "plan.radius", "plan.angle_deg", "plan.total_depth")
+        )
+    )
+    arc_end = kickoff + radius * np.sin(np.radians(np.abs(angle)))
+    out = [[] for _ in range(size)]
+    for i in np.flatnonzero(total < arc_end):
+        out[i].append(
+            f"plan.total_depth ({total[i]:g} m) lies within the arc, which ends at "
+            f"{arc_end[i]:.6g} m depth: the plan has no tangent hold and ends there"
+        )
+    return out
+
+
+def _py(a) -> Any:
+    a = np.asarray(a)
+    return a.tolist() if a.ndim else float(a)
+
+
+def _resolved(
+    raw, given, structure, name, label, v, duration, path_length, warnings, interval, t1, batched
+) -> dict:
+    """The resolved configuration of member 0 (every key with its value), for
+    ``summary.json`` and a sweep's attributes."""
+    first = (lambda a: np.asarray(a)[0]) if batched else (lambda a: a)
+    out: dict[str, Any] = {}
+    out["name"] = name if name is not None else pathlib.Path(label).stem
+    if not isinstance(out["name"], str):
+        raise ConfigError(f"name must be a string, got {out['name']!r}")
+    g_raw = raw.get("gravity", BY_NAME["gravity"].default)
+    if "gravity" in given.overrides:
+        g_raw = given.overrides["gravity"][0]
+    out["gravity"] = g_raw if isinstance(g_raw, str) else _py(first(v["gravity"]))
+    out["robot"] = {k: _py(first(v[f"robot.{k}"])) for k in table_keys("robot")}
+    soil = {"model": structure.soil_model}
+    for k in table_keys("soil", structure.soil_model):
+        name_k = f"soil.{k}"
+        if name_k in v:
+            soil[k] = _py(first(v[name_k]))
+        elif name_k == "soil.k2_over_k1" and given.present(name_k):
+            soil[k] = _py(given.get(BY_NAME[name_k])[0])
+    soil["projection"], soil["memory"] = structure.projection, structure.memory
+    out["soil"] = soil
+    out["damping"] = {k: _py(first(v[f"damping.{k}"])) for k in table_keys("damping")}
+    d0 = float(first(duration))
+    if structure.tracking:
+        out["control"] = {
+            "kp": _py(first(v["control.kp"])),
+            "kd": _py(first(v["control.kd"])),
+            "actuation": structure.actuation,
+        }
+        plan = {
+            k: _py(first(v[f"plan.{k}"]))
+            for k in ("kickoff_depth", "radius", "angle_deg", "total_depth", "speed")
+        }
+        plan["dls"] = 30.0 * 180.0 / math.pi / plan["radius"]
+        plan["duration"] = d0
+        plan["path_length"] = float(first(path_length))
+        plan["warnings"] = warnings[0]
+        out["plan"] = {
+            k: plan[k]
+            for k in (
+                "kickoff_depth",
+                "radius",
+                "dls",
+                "angle_deg",
+                "total_depth",
+                "speed",
+                "duration",
+                "path_length",
+                "warnings",
+            )
+        }
+    else:
+        drive = {}
+        for bar, primary in (("thrust_bar", "thrust"), ("torque_bar", "torque")):
+            if given.present(f"drive.{bar}"):
+                drive[bar] = _py(given.get(BY_NAME[f"drive.{bar}"])[0])
+            drive[primary] = _py(first(v[f"drive.{primary}"]))
+            if primary == "thrust":
+                drive["lateral"] = _py(first(v["drive.lateral"]))
+        drive["duration"] = d0
+        out["drive"] = drive
+    t1_0 = float(first(t1))
+    if interval is None:
+        if not (math.isfinite(t1_0) and t1_0 > 0):
+            raise ConfigError(
+                "solver.save_interval must be given: the default t1/10 needs a positive "
+                "reference axial stiffness"
+            )
+        interval = default_save_interval(t1_0, d0)
+    out["solver"] = {
+        "method": structure.method,
+        "rtol": _py(first(v["solver.rtol"])),
+        "atol": _py(first(v["solver.atol"])),
+        "max_steps": structure.max_steps,
+        "save_interval": interval,
+    }
+    return out

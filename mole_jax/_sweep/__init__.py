@@ -1,0 +1,20 @@
+"""Parametric sweeps: many runs of one model structure as one batched, jitted computation."""
+
+from ._dataset import (
+    COLUMNS as COLUMNS,
+    SUMMARY_CSV_COLUMNS as SUMMARY_CSV_COLUMNS,
+    SUMMARY_UNITS as SUMMARY_UNITS,
+    flat_members as flat_members,
+    member_metrics as member_metrics,
+    member_table as member_table,
+    write_netcdf as write_netcdf,
+    write_summary_csv as write_summary_csv,
+)
+from ._spec import SweepError as SweepError, SweepSpec as SweepSpec, load_sweep as load_sweep
+from ._sweep import (
+    DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE,
+    DEFAULT_NUM_SAVE as DEFAULT_NUM_SAVE,
+    Sweep as Sweep,
+    prepare as prepare,
+    sweep as sweep,
+)

@@ -1,0 +1,84 @@
+"""The ``mole-jax`` command line: one module per command, each ``add_parser`` + ``run``.
+
+Every command that writes takes the shared output options (``--out``, ``--force``,
+``--quiet``; see `_output`), checks its output folder before any work and writes it
+atomically. Bad input exits 2 with one line ``mole-jax CMD: error: ...``; a solver failure
+exits 3; Ctrl-C exits 130 having written nothing.
+"""
+
+import argparse
+import importlib
+import sys
+
+#: Subcommands and the modules implementing them; each module has ``add_parser(sub)`` and
+#: ``run(args) -> int``. The modules import the numerical code only inside ``run``, so
+#: ``--help`` stays quick.
+COMMANDS = {
+    "simulate": "mole_jax.cli.simulate",
+    "sweep": "mole_jax.cli.sweep",
+    "calibrate": "mole_jax.cli.calibrate",
+    "figures": "mole_jax.cli.figures",
+    "config": "mole_jax.cli.config",
+}
+
+_DESCRIPTION = """\
+mole-jax: a differentiable simulator of a mole-type burrowing robot in layered regolith
+(the 3-DOF rigid-rod model of the paper, as set out in docs/model.md; every configuration
+key is in docs/configuration.md).
+
+Units are SI (m, kg, s, N, rad) throughout; dogleg severity (DLS) is in deg/30 m.
+Every command that writes puts its files into --out (default: a new folder under
+./mole-out/; an existing folder must be empty unless --force) and prints where; bad input
+gets a one-line error naming the key or file, before any work is done.
+"""
+
+_EPILOG = "Run 'mole-jax COMMAND --help' for a command's options and files."
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps each command's one-line description on the line of its name."""
+
+    def __init__(self, prog: str) -> None:
+        super().__init__(prog, max_help_position=16)
+
+    def add_argument(self, action: argparse.Action) -> None:
+        super().add_argument(action)
+        # argparse sizes the name column without the subcommands' extra indent.
+        self._action_max_length = max(self._action_max_length, 15)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mole-jax`` parser with every subcommand of `COMMANDS`."""
+    from .. import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="mole-jax",
+        description=_DESCRIPTION,
+        epilog=_EPILOG,
+        formatter_class=_Formatter,
+    )
+    parser.add_argument("--version", action="version", version=f"mole-jax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module in COMMANDS.values():
+        importlib.import_module(module).add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``mole-jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .._errors import ConfigError
+    from .._simulate import SimulationError
+
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, SimulationError) as e:
+        print(f"mole-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2 if isinstance(e, ConfigError) else 3
+    except KeyboardInterrupt:
+        print(f"mole-jax {args.command}: interrupted; nothing written", file=sys.stderr)
+        return 130
+
+
+__all__ = ["COMMANDS", "build_parser", "main"]

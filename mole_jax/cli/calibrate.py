@@ -1,0 +1,94 @@
+"""``mole-jax calibrate STUDY.toml [--out DIR] [--force] [--quiet]``: fit parameters to
+reference trajectories."""
+
+import argparse
+import json
+import pathlib
+
+from ._output import add_output_arguments, resolve_output
+
+_HELP = """\
+Fit run-configuration parameters (damping, PD gains, soil stiffness, density, ...) to
+one or more reference trajectories by gradient descent through the solver, and report
+how well the data determine them.
+
+STUDY.toml:
+
+  [fit]
+  parameters = ["damping.cx", "control.kp", "control.kd[0]"]  # dotted keys; a list key
+                                      # fits every component, "control.kp[1]" one
+  optimizer = "adam"                  # "adam" (default) | "lbfgs"
+  steps = 500                         # step budget (0: only evaluate the start)
+  learning_rate = 0.05                # adam: in log-parameter units; lbfgs: first trial step
+  schedule = "cosine"                 # adam: "cosine" | "exponential" | "constant"
+  loss = "l2"                         # "l2" | "huber" | "cauchy"
+  robust_scale = 0.1                  # huber/cauchy delta, in channel scales
+  transform = "log"                   # "log" | "softplus", or a table by key
+  frozen = ["control.kp[2]"]          # held at their configured value
+  ftol = 1e-8                         # relative loss change (patience steps in a row)
+  gtol = 1e-6                         # max |dL/du| < gtol * L
+  patience = 5
+  checkpoints = 1024                  # RecursiveCheckpointAdjoint checkpoints (default: diffrax's)
+  [fit.bounds]
+  "control.kp" = [100.0, 1e5]         # natural units; upper may be "inf"
+
+  [[reference]]
+  config = "run.toml"                 # run configuration, relative to the study file; its
+                                      # values are the starting guesses
+  data = "observed.csv"               # column t (s) plus any of x, y, theta, P, F, M (SI)
+  weight = 1.0
+  channels = ["x", "P"]               # optional: use only these columns
+  scale = { x = 0.01 }                # optional: channel scales (default: the channel's std)
+
+Writes into --out: fit.json (fitted values, standard errors, correlation, losses,
+per-channel RMS before/after, loss history, warnings about parameters the data cannot
+determine), fit_<reference>.png (fit against reference per channel, before and after)
+and loss_history.png.
+"""
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="fit damping, gains and soil parameters to reference trajectories",
+        description=_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("study", type=pathlib.Path, metavar="STUDY.toml", help="calibration study")
+    add_output_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .. import __version__
+    from .._calibrate import calibrate, load_study, plot_fit
+    from .._errors import ConfigError
+
+    output = resolve_output(args, "calibrate")
+    study = load_study(args.study)
+    try:  # calibrate validates everything (data files, keys, bounds) before compiling
+        result = calibrate(
+            study.references, progress=False if args.quiet else output.meter, **study.options
+        )
+    except ConfigError as e:
+        raise type(e)(f"{args.study}: {e}") from None
+    with output.stage() as stage:
+        doc = result.to_json()
+        doc["study"] = str(args.study)
+        doc["mole_jax_version"] = __version__
+        (stage / "fit.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+        files = plot_fit(result, stage)
+
+    print(f"wrote {output.path}/ (fit.json, {', '.join(files)})")
+    width = max(len(n) for n in result.names)
+    for name, value, err in zip(result.names, result.values, result.errors, strict=True):
+        e = "undetermined" if err is None else f"+- {err:.3g} ({err / abs(value):.2%})"
+        print(f"  {name:<{width}} = {value:.6g} {e}")
+    status = "converged" if result.converged else "NOT converged"
+    print(
+        f"  loss {result.loss_initial:.4g} -> {result.loss_final:.4g} in {result.steps} steps "
+        f"({status}: {result.stop_reason}); {result.wall_time_s:.1f} s wall"
+    )
+    for w in result.warnings:
+        print(f"  warning: {w}")
+    return 0
