@@ -44,8 +44,10 @@ import scipy  # noqa: E402
 import scipy_reference as sr  # noqa: E402
 
 import mole_jax  # noqa: E402
-from mole_jax._config import DEFAULT_SOLVER  # noqa: E402
 from mole_jax._plan import Plan  # noqa: E402
+
+#: The default solver's name (``solver.method``), from the key registry.
+DEFAULT_SOLVER = next(k.default for k in mole_jax.KEYS if k.name == "solver.method")
 
 #: Accuracy target: max over the saved times of the position error |r - r_ref|, m.
 TARGET = 1e-5

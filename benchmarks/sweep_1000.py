@@ -33,7 +33,7 @@ def main() -> None:
         {"soil": {"k2_over_k1": 0.5}}, axes, num_save=args.num_save, chunk_size=args.chunk
     )
     t_prep = time.perf_counter() - t0
-    ds = sw.run(mole_jax._sweep.ProgressBar())
+    ds = sw.run(mole_jax.TextProgressMeter())
     mem = json.loads(ds.attrs["memory"])
     timing = json.loads(ds.attrs["timing"])
     status = ds["status"].values.ravel()

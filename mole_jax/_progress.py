@@ -79,6 +79,9 @@ class TextProgressMeter(AbstractProgressMeter):
     - `tty`: update lines in place (default: whether ``stream`` is a terminal).
     """
 
+    #: Off a terminal, at most one step line per this many seconds (and always the last).
+    plain_interval_s: float = 1.0
+
     def __init__(self, stream: TextIO | None = None, width: int = 30, tty: bool | None = None):
         self.stream = stream or sys.stderr
         self.width = width
@@ -89,6 +92,7 @@ class TextProgressMeter(AbstractProgressMeter):
         self._start = 0.0
         self._stop: threading.Event | None = None
         self._thread: threading.Thread | None = None
+        self._last_line = -float("inf")
         self._lock = threading.Lock()
 
     def _write(self, text: str) -> None:
@@ -102,6 +106,7 @@ class TextProgressMeter(AbstractProgressMeter):
     def init(self, label, total=None, unit=""):
         self._label, self._total, self._unit = label, total, unit
         self._start = time.perf_counter()
+        self._last_line = -float("inf")
         if total is None and self.tty:
             self._stop = threading.Event()
             self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -129,7 +134,8 @@ class TextProgressMeter(AbstractProgressMeter):
             line += f", {info}"
         if self.tty:
             self._write(f"\r{self._label}: {line}")
-        else:
+        elif done >= self._total or self._elapsed() - self._last_line >= self.plain_interval_s:
+            self._last_line = self._elapsed()
             self._write(f"    {line}\n")
 
     def close(self, info=""):

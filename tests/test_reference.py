@@ -64,7 +64,10 @@ def test_table2_reference_tight(reference_dir):
 
 
 def test_shipped_copy_matches_shared(reference_dir, shared_reference_dir):
-    shared = sorted(p.name for p in shared_reference_dir.iterdir())
-    assert shared == sorted(p.name for p in reference_dir.iterdir())
+    """The shipped data (configurations and trajectories) are the independent
+    implementation's, byte for byte; the README beside them is the project's own."""
+    data = ("*.csv", "*.toml")
+    shared = sorted(p.name for g in data for p in shared_reference_dir.glob(g))
+    assert shared and shared == sorted(p.name for g in data for p in reference_dir.glob(g))
     for name in shared:
         assert (reference_dir / name).read_bytes() == (shared_reference_dir / name).read_bytes()

@@ -25,10 +25,10 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import BY_NAME, KEYS, Key, soil_model_of
 from .._control import PDTracking
 from .._dynamics import Model
 from .._errors import ConfigError, closest
-from .._regolith import ConstantProfile, LayeredProfile, LinearProfile, TabulatedProfile
 from ._references import PreparedReference
 from ._transforms import TRANSFORMS
 
@@ -37,52 +37,23 @@ class _Absent(Exception):
     """The key has no leaf in this reference's model (the message says why)."""
 
 
-_PROFILE_NAMES = {ConstantProfile: "constant", LayeredProfile: "layered",
-                  LinearProfile: "linear", TabulatedProfile: "table"}  # fmt: skip
-_KSOIL = (ConstantProfile, LayeredProfile, TabulatedProfile)
+def _accessor(key: Key) -> Callable[[Model], Any]:
+    """The registry's leaf of ``key``, or `_Absent` where this model has none (a soil
+    key of another soil model, a tracking key in an open-loop run)."""
+
+    def leaf(model: Model):
+        if key.mode == "tracking" and not isinstance(model.driver, PDTracking):
+            raise _Absent("an open-loop [drive] run")
+        soil = soil_model_of(model.regolith.profile)
+        if key.soil_models is not None and soil not in key.soil_models:
+            raise _Absent(f"soil.model = {soil!r}")
+        return key.leaf(model)
+
+    return leaf
 
 
-def _profile(m: Model, *types):
-    profile = m.regolith.profile
-    if not isinstance(profile, types):
-        name = _PROFILE_NAMES.get(type(profile), type(profile).__name__)
-        raise _Absent(f"soil.model = {name!r}")
-    return profile
-
-
-def _driver(m: Model) -> PDTracking:
-    if not isinstance(m.driver, PDTracking):
-        raise _Absent("an open-loop [drive] run")
-    return m.driver
-
-
-#: Fittable keys and how each finds its leaf in a `Model` (scalar or vector).
-FITTABLE: dict[str, Callable[[Model], Any]] = {
-    "damping.cx": lambda m: m.damping.cx,
-    "damping.cy": lambda m: m.damping.cy,
-    "damping.ctheta": lambda m: m.damping.ctheta,
-    "control.kp": lambda m: _driver(m).kp,
-    "control.kd": lambda m: _driver(m).kd,
-    "soil.k1": lambda m: _profile(m, *_KSOIL).k1,
-    "soil.k2": lambda m: _profile(m, *_KSOIL).k2,
-    "soil.slope_axial": lambda m: _profile(m, LinearProfile).slope_axial,
-    "soil.slope_lateral": lambda m: _profile(m, LinearProfile).slope_lateral,
-    "soil.density": lambda m: m.regolith.density,
-    "soil.friction": lambda m: m.regolith.friction,
-    "gravity": lambda m: m.regolith.gravity,
-    "robot.mass": lambda m: m.robot.mass,
-    "robot.diameter": lambda m: m.robot.diameter,
-    "robot.lateral_arm": lambda m: m.robot.lateral_arm,
-    "robot.a_over_b": lambda m: m.robot.a_over_b,
-}
-_NOT_FITTABLE = {
-    "soil.interfaces": "interface depths must stay ordered",
-    "soil.depth": "tabulated depths must stay ordered",
-    "soil.transition_width": "it may be 0 (sharp layers)",
-    "robot.length": "it is the length unit of the plan and scales",
-}
-_STRUCTURE_PREFIXES = ("soil.model", "soil.projection", "soil.memory", "control.actuation",
-                       "solver.", "plan.", "drive.", "name")  # fmt: skip
+#: Fittable keys (the registry's ``fittable``) and how each finds its leaf in a `Model`.
+FITTABLE: dict[str, Callable[[Model], Any]] = {k.name: _accessor(k) for k in KEYS if k.fittable}
 _KEY_RE = re.compile(r"^([A-Za-z_][A-Za-z0-9_.]*?)(?:\[(\d+)\])?$")
 
 
@@ -96,12 +67,14 @@ def parse_key(key: Any) -> tuple[str, int | None]:
     base, index = match.group(1), match.group(2)
     if base not in FITTABLE:
         fittable = ", ".join(FITTABLE)
-        if base in _NOT_FITTABLE:
-            raise ConfigError(f"{key}: not fittable ({_NOT_FITTABLE[base]}); fittable: {fittable}")
-        if base.startswith(_STRUCTURE_PREFIXES) or base in ("soil", "control", "damping"):
-            raise ConfigError(
-                f"{key}: not fittable (structure, a known input or a table); fittable: {fittable}"
+        known = BY_NAME.get(base)
+        if known is not None:
+            why = known.not_fittable or (
+                "it changes the model's structure" if known.structural else "a table or a name"
             )
+            raise ConfigError(f"{key}: not fittable ({why}); fittable: {fittable}")
+        if base in ("soil", "control", "damping", "robot", "plan", "drive", "solver"):
+            raise ConfigError(f"{key}: not fittable (a table); fittable: {fittable}")
         hint = closest(base, FITTABLE)
         raise ConfigError(
             f"unknown parameter key {key!r}"

@@ -1,7 +1,12 @@
 """Run configurations: the key registry, validation, and building models from keys."""
 
 from .._errors import ConfigError as ConfigError
-from ._build import Structure as Structure, build_model as build_model
+from ._build import (
+    PROFILES as PROFILES,
+    Structure as Structure,
+    build_model as build_model,
+    soil_model_of as soil_model_of,
+)
 from ._keys import (
     BY_NAME as BY_NAME,
     KEYS as KEYS,

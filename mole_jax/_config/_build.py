@@ -21,6 +21,19 @@ from .._regolith import (
 )
 from .._robot import Robot
 
+#: The profile class of each ``soil.model``.
+PROFILES = {
+    "constant": ConstantProfile,
+    "layered": LayeredProfile,
+    "linear": LinearProfile,
+    "table": TabulatedProfile,
+}
+
+
+def soil_model_of(profile) -> str:
+    """The ``soil.model`` name of a profile (its class name if it is not one of them)."""
+    return next((k for k, v in PROFILES.items() if isinstance(profile, v)), type(profile).__name__)
+
 
 @dataclasses.dataclass(frozen=True)
 class Structure:
@@ -51,20 +64,16 @@ def build_model(structure: Structure, v: dict) -> Model:
         lateral_arm=v["robot.lateral_arm"],
         a_over_b=v["robot.a_over_b"],
     )
-    model = structure.soil_model
-    if model == "constant":
-        profile = ConstantProfile(v["soil.k1"], v["soil.k2"])
-    elif model == "linear":
-        profile = LinearProfile(v["soil.slope_axial"], v["soil.slope_lateral"])
-    elif model == "layered":
-        profile = LayeredProfile(
-            interfaces=v["soil.interfaces"],
-            k1=v["soil.k1"],
-            k2=v["soil.k2"],
-            transition_width=v["soil.transition_width"],
-        )
+    soil = structure.soil_model
+    if soil == "linear":
+        args = (v["soil.slope_axial"], v["soil.slope_lateral"])
+    elif soil == "layered":
+        args = (v["soil.interfaces"], v["soil.k1"], v["soil.k2"], v["soil.transition_width"])
+    elif soil == "table":
+        args = (v["soil.depth"], v["soil.k1"], v["soil.k2"])
     else:
-        profile = TabulatedProfile(v["soil.depth"], v["soil.k1"], v["soil.k2"])
+        args = (v["soil.k1"], v["soil.k2"])
+    profile = PROFILES[soil](*args)
     regolith = Regolith(
         profile=profile,
         projection=PROJECTIONS[structure.projection](),

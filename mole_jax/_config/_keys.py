@@ -60,7 +60,7 @@ SOLVERS: dict[str, type[diffrax.AbstractSolver]] = {
 #: Saved-time budget of one run (``duration / save_interval``).
 MAX_SAVED_TIMES = 2_000_000
 #: The default output interval is ``t1/10``, but never more than this many intervals per
-#: run: a Table 2 run (5,036 s, t1 = 2 s) would otherwise write 25,000 rows.
+#: run: a Table 2 run (5,003 s, t1 = 2 s) would otherwise write 25,182 rows.
 DEFAULT_MAX_SAVE_INTERVALS = 1000
 
 

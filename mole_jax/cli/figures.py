@@ -11,7 +11,10 @@ cases run as one batched sweep (mole_jax.sweep). Writes into --out one PNG per f
 (axes with units; dimensionless quantities as in the paper: xbar = x/L_B,
 tau_1 = t/t1) and figures.md: for each figure the paper's claim (Sections 3-4), what the
 model gives (the deciding numbers) and whether it reproduces the claim; figures.json
-holds the same. Takes a few minutes on two CPU cores (about eight compilations).
+holds the same, and the readings matrix: each claim's verdict under every reading of the
+paper's ambiguities (soil memory x actuation x projection; docs/model.md). All readings
+take about 7 minutes on two CPU cores (mostly compiling: each reading is a new
+structure); --readings default about 1 minute.
 """
 
 #: Arguments of this command that are not passed on to `mole_jax.paper.write_figures`.
@@ -31,6 +34,12 @@ def add_parser(sub) -> None:
         metavar="FIG",
         help="only these figures (names: 8 9 10 11 12 14-15 16-17 18 19 20 21 22)",
     )
+    p.add_argument(
+        "--readings",
+        choices=("all", "default"),
+        default="all",
+        help="run every reading of the paper's ambiguities (default) or only each figure's own",
+    )
     add_output_arguments(p)
     p.set_defaults(func=run)
 
@@ -47,7 +56,7 @@ def run(args) -> int:
                 f"--only: unknown figure {bad[0]!r}; choose from {', '.join(FIGURES)}"
             )
     output = resolve_output(args, "figures")
-    # Options added to the parser later (e.g. --readings) go to write_figures by name.
+    # The remaining options (--readings) go to write_figures by name.
     extra = {k: v for k, v in vars(args).items() if k not in _OWN}
     with output.stage(announce=False) as stage:
         results = write_figures(stage, only=only, progress=output.meter, **extra)

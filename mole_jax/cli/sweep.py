@@ -32,7 +32,8 @@ not fail the others; its status says why.
 
 #: Members' plan warnings shown after the sweep (the rest are in sweep.nc).
 _SHOWN_WARNINGS = 3
-#: Validation takes ~15 ms per member (one load_run each): its phase shows from this many.
+#: Members are validated as arrays (about 0.06 s for 10,000 once warm): the phase shows
+#: from this many.
 _SHOW_VALIDATION = 200
 
 
