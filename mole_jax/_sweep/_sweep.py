@@ -30,9 +30,7 @@ import pathlib
 import resource
 import time
 from collections.abc import Sequence
-from typing import Any
 
-import equinox as eqx
 import jax
 import numpy as np
 
@@ -47,9 +45,9 @@ from .._config import (
     with_values,
 )
 from .._dynamics import N_STATE
-from .._outputs import outputs
 from .._progress import AbstractProgressMeter, QuietProgressMeter, TextProgressMeter
-from .._simulate import SolverConfig, result_message, solve
+from .._simulate import result_message
+from ._batch import ChunkRunner
 from ._dataset import COLUMNS, dataset
 from ._spec import SweepError, SweepSpec, check_spec
 
@@ -59,56 +57,6 @@ DEFAULT_NUM_SAVE = 201
 #: Default chunk size (members per compiled batch), rounded up to a multiple of the devices.
 #: 256: the best throughput measured on 2 cores with one or two XLA devices (RESULTS.md).
 DEFAULT_CHUNK_SIZE = 256
-
-
-class _Batch(eqx.Module):
-    """Per-member arrays of one chunk (leading axis: the batch)."""
-
-    model: Any
-    ts: Any
-    rtol: Any
-    atol: Any
-
-
-def _batched_run(static, solver, adjoint, max_steps: int):
-    """The function of one chunk's dynamic arrays -> per-member outputs, to be jitted."""
-
-    def one(model_dyn, ts, rtol, atol):
-        model = eqx.combine(model_dyn, static)
-        config = SolverConfig(
-            solver=solver, rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint
-        )
-        sol = solve(model, ts, config)
-        out = outputs(model, sol)
-        return out, {"result": sol.result, "finite": sol.finite, "num_steps": sol.num_steps}
-
-    def run(batch: _Batch):
-        return eqx.filter_vmap(one)(batch.model, batch.ts, batch.rtol, batch.atol)
-
-    return run
-
-
-# Compiled executables by structure: a second sweep of the same structure in one process
-# reuses the first's (`jax.jit`'s own cache does not hold `.lower().compile()` results,
-# which are needed for the memory analysis reported with the sweep).
-_COMPILED: dict = {}
-
-
-def _compiled(key, fn, example):
-    """Compile ``fn`` for ``example`` once per structure; returns (compiled, memory stats)."""
-    if key not in _COMPILED:
-        compiled = jax.jit(fn).lower(example).compile()
-        try:
-            ma = compiled.memory_analysis()
-            mem = {
-                "argument_bytes": int(ma.argument_size_in_bytes),
-                "output_bytes": int(ma.output_size_in_bytes),
-                "temp_bytes": int(ma.temp_size_in_bytes),
-            }
-        except Exception:  # noqa: BLE001  (memory analysis is backend-dependent)
-            mem = {}
-        _COMPILED[key] = (compiled, mem)
-    return _COMPILED[key]
 
 
 @dataclasses.dataclass
@@ -139,6 +87,11 @@ class Sweep:
     def bytes_per_member(self) -> int:
         """Saved arrays per member: ``num_save * (N_STATE + len(COLUMNS) + 1) * 8`` bytes."""
         return self.num_save * (N_STATE + len(COLUMNS) + 1) * 8
+
+    def chunks(self) -> list[np.ndarray]:
+        """The members of each chunk, in the order they run (indices into the members)."""
+        n, c = self.size, self.chunk_size
+        return [np.arange(a, min(a + c, n)) for a in range(0, n, c)]
 
     def ts(self, index) -> np.ndarray:
         """Save times of members ``index``: ``linspace(0, T_i, num_save)``, s."""
@@ -277,48 +230,10 @@ def sweep(
 
 def _run(sw: Sweep, progress: AbstractProgressMeter):
     start = time.perf_counter()
-    members = sw.members
-    n, chunk = sw.num_save, sw.chunk_size
-    dyn, static = eqx.partition(members.model, eqx.is_array)
-    s0 = members.solver
-    fn = _batched_run(static, s0.solver, s0.adjoint, s0.max_steps)
-    mesh = jax.sharding.Mesh(np.array(sw.devices), ("batch",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-
-    def batch_of(index: np.ndarray) -> _Batch:
-        b = _Batch(
-            model=jax.tree.map(lambda a: np.asarray(a)[index], dyn),
-            ts=sw.ts(index),
-            rtol=np.asarray(members.rtol, dtype=float)[index],
-            atol=np.asarray(members.atol, dtype=float)[index],
-        )
-        return jax.device_put(b, sharding)
-
-    chunks = [np.arange(a, min(a + chunk, sw.size)) for a in range(0, sw.size, chunk)]
-
-    def padded(index: np.ndarray) -> np.ndarray:
-        return np.concatenate([index, np.full(chunk - len(index), index[-1])])
-
-    leaves = jax.tree.leaves(dyn)
-    key = (
-        jax.tree.structure(dyn),
-        tuple((np.shape(x)[1:], np.asarray(x).dtype.str) for x in leaves),
-        jax.tree.structure(static),
-        type(s0.solver),
-        s0.max_steps,
-        type(s0.adjoint),
-        n,
-        chunk,
-        tuple(str(d) for d in sw.devices),
-    )
+    n = sw.num_save
+    runner = ChunkRunner(sw)
     t_compile = time.perf_counter()
-    with progress.phase(
-        f"compiling the batched solver ({chunk} members per chunk, {n} saved states each, "
-        f"{len(sw.devices)} device(s))"
-        if key not in _COMPILED
-        else "reusing the compiled batched solver"
-    ):
-        compiled, mem = _compiled(key, fn, batch_of(padded(chunks[0])))
+    runner.compile(progress)
     t_compile = time.perf_counter() - t_compile
 
     cols = {c: np.empty((sw.size, n)) for c in COLUMNS}
@@ -328,16 +243,14 @@ def _run(sw: Sweep, progress: AbstractProgressMeter):
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t_run = time.perf_counter()
     done = 0
+    chunks = sw.chunks()
     progress.init(f"sweep of {sw.size} members", total=len(chunks), unit="chunks")
     for ci, index in enumerate(chunks):
-        out, stats = compiled(batch_of(padded(index)))
-        k = len(index)
+        r = runner(index)
         for c in COLUMNS:
-            cols[c][index] = np.asarray(out[c])[:k]
-        result[index] = np.asarray(stats["result"])[:k]
-        finite[index] = np.asarray(stats["finite"])[:k]
-        num_steps[index] = np.asarray(stats["num_steps"])[:k]
-        done += k
+            cols[c][index] = r.columns[c]
+        result[index], finite[index], num_steps[index] = r.result, r.finite, r.num_steps
+        done += len(index)
         elapsed = time.perf_counter() - t_run
         progress.step(ci + 1, f"{done}/{sw.size} members, {elapsed / done * 1e3:.1f} ms/member")
     progress.close()
@@ -347,6 +260,8 @@ def _run(sw: Sweep, progress: AbstractProgressMeter):
         result_message(int(r)) if r != 0 else ("ok" if f else "non-finite state (NaN or inf)")
         for r, f in zip(result, finite, strict=True)
     ]
+    mem = runner.memory
+    chunk = sw.chunk_size
     memory = {
         "bytes_per_member": sw.bytes_per_member,
         "chunk_size": chunk,
