@@ -14,6 +14,7 @@ names the file, the key and what is allowed; errors about one member of a batch 
 
 import copy
 import dataclasses
+import functools
 import math
 import pathlib
 import tomllib
@@ -350,17 +351,37 @@ def _load(raw: dict, overrides: dict[str, list] | None, label: str):
     # Members' arrays broadcast to (size, ...); one run's squeezed to its own shape.
     if batched:
         v = {k: np.broadcast_to(a, (size, *a.shape[1:])) for k, a in v.items()}
-        build = jax.vmap(build_model, in_axes=(None, 0))
-        scale = jax.vmap(scales)
+        build = _build_batch
     else:
         v = {k: a[0] for k, a in v.items()}
-        build, scale = build_model, scales
-    model = build(structure, v)
-    sc = scale(model)
+        build = _build_one
+    model, sc = build(structure, v)
     if given.present("drive.thrust_bar") or given.present("drive.torque_bar"):
         v = _drive_bars(given, v, sc, batched)
-        model = build(structure, v)
+        model, sc = build(structure, v)
     return _finish(raw, given, structure, name, label, v, model, sc, size, batched)
+
+
+def _model_and_scales(structure: Structure, v: dict):
+    model = build_model(structure, v)
+    return model, scales(model)
+
+
+# One compiled program builds the model (a few dozen small eager ops would each compile
+# on first use: 1.1 s for a first 10,000-member sweep in a process, 0.18 s compiled), and
+# one run is built by the same compiled arithmetic as a batch, so both agree to the bit.
+_build_one = jax.jit(_model_and_scales, static_argnums=0)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _build_batch(structure: Structure, v: dict):
+    return jax.vmap(functools.partial(_model_and_scales, structure))(v)
+
+
+@jax.jit
+@jax.vmap
+def _plan_lengths(model):
+    return model.driver.plan.length, model.driver.plan.duration
 
 
 def _drive_bars(given: _Given, v: dict, sc, batched: bool) -> dict:
@@ -395,11 +416,11 @@ def _finish(raw, given, structure, name, label, v, model, sc, size, batched):
     solver_t = raw.get("solver", {})
     tracking = structure.tracking
     if tracking:
-
-        def lengths(m):
-            return m.driver.plan.length, m.driver.plan.duration
-
-        path_length, duration = map(np.asarray, (jax.vmap(lengths) if batched else lengths)(model))
+        if batched:
+            path_length, duration = map(np.asarray, _plan_lengths(model))
+        else:
+            plan = model.driver.plan
+            path_length, duration = np.asarray(plan.length), np.asarray(plan.duration)
         if given.present("plan.duration"):
             duration = np.broadcast_to(v["plan.duration"], np.shape(duration))
         warnings = _plan_warnings(v, size, batched)
