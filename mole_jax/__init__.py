@@ -6,6 +6,13 @@ Lunar Subsurface Exploration", as fixed by docs/model.md. Units are SI throughou
 float64 is enabled on import (the Table 2 tracking system is stiff and its saved
 quantities span ten orders of magnitude); set ``MOLE_JAX_ENABLE_X64=0`` before importing
 to keep JAX's float32 default.
+
+Compiled programs are kept in JAX's persistent compilation cache, in
+``~/.cache/mole_jax/jax`` (``$XDG_CACHE_HOME`` is honoured), so that a second process
+skips compiling; ``MOLE_JAX_CACHE_DIR=/path`` moves it and ``MOLE_JAX_CACHE_DIR=0`` turns
+it off. For the solves to be cacheable, ``EQX_ON_ERROR=nan`` is set for the process
+unless already set (equinox's checks then give NaN, reported as a failed run, instead of
+calling back into Python); see `mole_jax._cache`.
 """
 
 import importlib.metadata as _metadata
@@ -13,8 +20,19 @@ import os as _os
 
 import jax as _jax
 
+from ._devices import configure_cpu_devices as _configure_cpu_devices
+
+# One XLA CPU device per usable core (sweeps shard over them): before JAX's backend starts.
+_configure_cpu_devices()
+
 if _os.environ.get("MOLE_JAX_ENABLE_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
+
+# Before any submodule imports equinox: the persistent compilation cache and
+# ``EQX_ON_ERROR=nan`` (see `mole_jax._cache`).
+from ._cache import configure as _configure_cache  # noqa: E402
+
+_configure_cache()
 
 from ._calibrate import (  # noqa: E402
     CalibrationProblem,

@@ -95,12 +95,12 @@ class Plan(eqx.Module):
                 raise ValueError(
                     f"plan.total_depth ({total}) must be below plan.kickoff_depth ({kickoff})"
                 )
-        else:
-            radius = eqx.error_if(radius, radius <= 0, "plan.radius must be > 0")
         lengths = jnp.stack([kickoff, radius * jnp.abs(angle), tangent])
-        curvatures = jnp.stack(
-            [jnp.zeros_like(radius), jnp.sign(angle) / radius, jnp.zeros_like(radius)]
-        )
+        # A traced radius <= 0 makes the arc's curvature NaN, which the solve reports as
+        # invalid input (`mole_jax.Solution.result`): a status, not an eqx.error_if host
+        # callback, so that the compiled solve stays cacheable.
+        arc = jnp.where(radius > 0, jnp.sign(angle) / radius, jnp.nan)
+        curvatures = jnp.stack([jnp.zeros_like(radius), arc, jnp.zeros_like(radius)])
         return cls(lengths=lengths, curvatures=curvatures, speed=speed)
 
     # ----------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._control import PDTracking
 from ._custom_types import Array, Times
 from ._dynamics import Model
 from ._rosenbrock import Rodas4P2
@@ -26,9 +27,10 @@ class Solution(eqx.Module):
     """The raw result of a run: saved times and states, and solver statistics.
 
     ``ys[i]`` is the state at ``ts[i]`` (components named by ``mole_jax.STATE_NAMES``).
-    ``result`` is diffrax's outcome code (0: success), ``finite`` whether every saved
-    state is finite. Use `mole_jax.outputs` for the derived quantities of docs/model.md
-    section 7.
+    ``result`` is the outcome code (0: success; `result_message` reads it): diffrax's
+    outcomes, or a check of the run's inputs that failed (`INPUT_ERRORS`; such a run is
+    not integrated). ``finite`` is whether every saved state is finite. Use
+    `mole_jax.outputs` for the derived quantities of docs/model.md section 7.
     """
 
     ts: Times
@@ -72,6 +74,17 @@ def _result_items() -> tuple:
 #: last: an outcome not in this list).
 RESULT_ITEMS = _result_items()
 
+#: mole_jax's checks of a run's inputs that may arrive traced (``jit``, ``vmap``, ``grad``;
+#: concrete values are checked when the model is built), by the `Solution.result` code
+#: that reports each: ``INPUT_ERROR_BASE + i``. They are status codes rather than
+#: ``eqx.error_if`` so that the compiled solve has no host callback and can be kept in
+#: the persistent compilation cache (`mole_jax._cache`).
+INPUT_ERRORS = (
+    "robot: mass, length and inertia must be > 0",
+    "plan: non-finite curvature (plan.radius must be > 0)",
+)
+INPUT_ERROR_BASE = len(RESULT_ITEMS) + 1
+
 
 def result_code(result) -> Array:
     """The integer code of a diffrax ``RESULTS`` item (its index in `RESULT_ITEMS`),
@@ -83,12 +96,20 @@ def result_code(result) -> Array:
 
 
 def result_message(code: int) -> str:
-    """diffrax's message for a `Solution.result` code (0: ``"ok"``)."""
+    """The message of a `Solution.result` code (0: ``"ok"``): diffrax's, or the failed
+    input check's (`INPUT_ERRORS`)."""
     if code == 0:
         return "ok"
     if 0 < code < len(RESULT_ITEMS):
         return diffrax.RESULTS[RESULT_ITEMS[code]]
+    if is_input_error(code):
+        return INPUT_ERRORS[code - INPUT_ERROR_BASE]
     return f"solver failure (code {code})"
+
+
+def is_input_error(code: int) -> bool:
+    """Whether a `Solution.result` code is a failed input check (not a solver outcome)."""
+    return 0 <= code - INPUT_ERROR_BASE < len(INPUT_ERRORS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,10 +151,14 @@ def _solve(
     """Traceable core: integrate from t = 0 and save at ``ts``."""
     t1 = ts[-1]
     prepared = model.prepare()
+    invalid = _input_error(model)
 
     def vector_field(t, z, args):
         # A stage time t0 + c h with c = 1 can round one ulp past t1.
-        return prepared.vector_field(jnp.minimum(t, t1), z, args)
+        dz = prepared.vector_field(jnp.minimum(t, t1), z, args)
+        # A run with invalid input is not integrated: with dz = 0 it takes a few steps,
+        # not its (maybe NaN or unbounded) dynamics' step budget; its code says why.
+        return jnp.where(invalid == 0, dz, jnp.zeros_like(dz))
 
     term = diffrax.ODETerm(vector_field)
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
@@ -149,7 +174,6 @@ def _solve(
         jumps = jnp.where(inside, jumps, 2 * t1 + 1)
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
     y0 = model.initial_state()
-    y0 = _check_model(model, y0)
     sol = diffrax.diffeqsolve(
         term,
         solver,
@@ -168,7 +192,7 @@ def _solve(
     return Solution(
         ts=ts,
         ys=ys,
-        result=result_code(sol.result),
+        result=jnp.where(invalid == 0, result_code(sol.result), invalid),
         finite=jnp.all(jnp.isfinite(ys)),
         num_steps=stats["num_steps"],
         num_accepted_steps=stats["num_accepted_steps"],
@@ -176,11 +200,20 @@ def _solve(
     )
 
 
-def _check_model(model: Model, y0: Array) -> Array:
-    """Traced checks of values that may arrive as tracers (vmap, grad)."""
+def _input_error(model: Model) -> Array:
+    """The `Solution.result` code of the first failed `INPUT_ERRORS` check, 0 if none:
+    traced checks of values that may arrive as tracers (vmap, grad)."""
     robot = model.robot
-    bad = (robot.mass <= 0) | (robot.length <= 0) | (robot.inertia <= 0)
-    return eqx.error_if(y0, bad, "robot: mass, length and inertia must be > 0")
+    checks = [(robot.mass <= 0) | (robot.length <= 0) | (robot.inertia <= 0)]
+    if isinstance(model.driver, PDTracking):
+        # `Plan.dogleg` makes a traced radius <= 0 a NaN curvature.
+        checks.append(~jnp.all(jnp.isfinite(model.driver.plan.curvatures)))
+    else:
+        checks.append(jnp.asarray(False))
+    code = jnp.zeros((), int)
+    for i, bad in reversed(list(enumerate(checks))):
+        code = jnp.where(bad, INPUT_ERROR_BASE + i, code)
+    return code
 
 
 # jax.jit rather than eqx.filter_jit: a Model's leaves are all arrays and its structure is
@@ -191,10 +224,12 @@ _solve_jit = jax.jit(_solve, static_argnames=("solver", "adjoint", "max_steps"))
 def solve(model: Model, ts: Times, config: SolverConfig = SolverConfig()) -> Solution:
     """Traceable form of `simulate` for callers that ``jit``/``vmap``/``grad`` themselves
     (sweeps, calibration). Solver failures (step budget, non-finite state) do not raise:
-    check ``solution.ok``. One exception: parameters that make the implicit stages' linear
-    system non-finite (NaN or inf Jacobian) raise lineax's ``EquinoxRuntimeError`` from
-    inside the root finder; callers probing arbitrary parameter values (line searches)
-    should catch it, as `mole_jax.calibrate` does."""
+    check ``solution.ok`` (invalid traced inputs included: `INPUT_ERRORS`). The library
+    checks inside diffrax and lineax (saved times in range, non-finite linear solves)
+    give NaN, hence ``finite`` false, under ``EQX_ON_ERROR=nan``, which mole_jax sets
+    unless the user chose otherwise (`mole_jax._cache`); under ``EQX_ON_ERROR=raise``
+    they raise equinox's ``EquinoxRuntimeError`` instead, so callers probing arbitrary
+    parameter values (line searches) should catch it, as `mole_jax.calibrate` does."""
     dtype = ts.dtype
     return _solve(
         model,
@@ -248,6 +283,8 @@ def simulate(
     )
     # One device-to-host transfer for both flags (each costs ~0.1 ms on its own).
     result, finite = jax.device_get((sol.result, sol.finite))
+    if throw and is_input_error(int(result)):
+        raise SimulationError(f"{name}: {result_message(int(result))}")
     if throw and not (int(result) == 0 and bool(finite)):
         raise SimulationError(
             f"{name}: solver failed after {int(sol.num_steps)} steps: {sol.message()} "

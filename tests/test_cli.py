@@ -291,6 +291,6 @@ def test_plot_sweep_cli_example(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["sweep", str(f), "--out", str(out), "--quiet"]) == 0
     assert {p.name for p in out.iterdir()} == {
-        "sweep.nc", "summary.csv", "sweep_depth.png", "sweep_metrics.png",
+        "sweep.zarr", "sweep.nc", "summary.csv", "sweep_depth.png", "sweep_metrics.png",
     }  # fmt: skip
     assert "wrote" in capsys.readouterr().out

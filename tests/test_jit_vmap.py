@@ -96,15 +96,29 @@ def test_max_steps_is_an_error_naming_the_run():
 def test_nan_parameter_is_an_error_not_nan_output():
     cfg = _variant(0)
     ts = np.linspace(0.0, 250.0, N_SAVE)
-    bad = eqx.tree_at(lambda m: m.regolith.profile.k1, cfg.model, jnp.asarray(jnp.nan))
+    k1 = cfg.model.regolith.profile.k1
+    bad = eqx.tree_at(lambda m: m.regolith.profile.k1, cfg.model, jnp.full_like(k1, jnp.nan))
     with pytest.raises(mj.SimulationError, match="nan-run"):
         mj.simulate(bad, ts, name="nan-run")
 
 
-def test_traced_check_on_mass():
-    """Values that arrive traced are checked with eqx.error_if inside the solve."""
-    cfg = _variant(0)
-    ts = jnp.linspace(0.0, 250.0, N_SAVE)
-    bad = eqx.tree_at(lambda m: m.robot.mass, cfg.model, jnp.asarray(-1.0))
-    with pytest.raises(Exception, match="mass"):
-        eqx.filter_jit(mj.solve)(bad, ts).ys.block_until_ready()
+def test_traced_checks():
+    """Values that arrive traced (`simulate` traces every leaf of the model) are checked
+    inside the solve: a status code (no host callback, so the executable is cacheable)
+    that `simulate` raises as an error naming the run and the input."""
+    base = _variant(0).model
+    ts = np.linspace(0.0, 250.0, N_SAVE)
+    # full_like: a weakly typed jnp.asarray(-1.0) would be a new signature (a recompile).
+    bad = eqx.tree_at(lambda m: m.robot.mass, base, jnp.full_like(base.robot.mass, -1.0))
+    with pytest.raises(mj.SimulationError, match="bad-mass: robot: mass, length and inertia"):
+        mj.simulate(bad, ts, name="bad-mass")
+    sol = mj.simulate(bad, ts, throw=False)
+    assert not bool(sol.ok) and sol.message() == "robot: mass, length and inertia must be > 0"
+    # An invalid run is not integrated: it costs a few steps, not the step budget.
+    assert int(sol.num_steps) < 20
+    # A dogleg's traced radius <= 0 gives a NaN curvature, which the solve names.
+    curvatures = jax.jit(lambda r: mj.Plan.dogleg(0.5, r, 5.0, 3.0, 0.01).curvatures)
+    assert np.isnan(curvatures(jnp.asarray(-20.0))[1])
+    plan = eqx.tree_at(lambda p: p.curvatures, base.driver.plan, curvatures(jnp.asarray(-20.0)))
+    with pytest.raises(mj.SimulationError, match=r"bad-plan: .*plan\.radius must be > 0"):
+        mj.simulate(eqx.tree_at(lambda m: m.driver.plan, base, plan), ts, name="bad-plan")

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import numpy as np
 import pytest
 import xarray as xr
@@ -230,22 +231,25 @@ class _Recorder(mole_jax.AbstractProgressMeter):
 
 
 def test_two_cpu_devices_equal_one(grid, tmp_path):
+    # mole_jax gives this process one CPU device per core: the other count runs in a
+    # subprocess (the device count is fixed when JAX starts).
+    ndev = len(jax.devices())
+    other = 1 if ndev > 1 else 2
     script = textwrap.dedent(f"""
-        import os, sys
-        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+        import sys
         import jax
         jax.config.update("jax_enable_x64", True)
         jax.config.update("jax_numpy_dtype_promotion", "strict")
         import numpy as np, mole_jax
-        assert len(jax.devices()) == 2, jax.devices()
+        assert len(jax.devices()) == {other}, jax.devices()
         ds = mole_jax.sweep({{}}, {{"plan.radius": {RADII}, "plan.speed": {SPEEDS}}},
                             num_save={NUM_SAVE}, chunk_size={CHUNK})
         np.savez(sys.argv[1], x=ds["x"].values, Rc=ds["Rc_over_R"].values,
                  FP=ds["F_over_P"].values, ndev=ds.attrs["num_devices"])
     """)
-    out = tmp_path / "two.npz"
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    out = tmp_path / "other.npz"
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env["MOLE_JAX_CPU_DEVICES"] = str(other)
     proc = subprocess.run(
         [sys.executable, "-c", script, str(out)],
         env=env,
@@ -255,7 +259,7 @@ def test_two_cpu_devices_equal_one(grid, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     two = np.load(out)
-    assert int(two["ndev"]) == 2
+    assert int(two["ndev"]) == other and grid.attrs["num_devices"] == ndev
     _close(two["x"], grid["x"].values, rel=1e-9)
     _close(two["Rc"], grid["Rc_over_R"].values, rel=1e-9)
     _close(two["FP"], grid["F_over_P"].values, rel=1e-6)

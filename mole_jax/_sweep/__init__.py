@@ -4,6 +4,7 @@ from ._dataset import (
     COLUMNS as COLUMNS,
     SUMMARY_CSV_COLUMNS as SUMMARY_CSV_COLUMNS,
     SUMMARY_UNITS as SUMMARY_UNITS,
+    chunk_metrics as chunk_metrics,
     flat_members as flat_members,
     member_metrics as member_metrics,
     member_table as member_table,
@@ -11,6 +12,14 @@ from ._dataset import (
     write_summary_csv as write_summary_csv,
 )
 from ._spec import SweepError as SweepError, SweepSpec as SweepSpec, load_sweep as load_sweep
+from ._store import (
+    STORE_NAME as STORE_NAME,
+    StoreError as StoreError,
+    SweepStore as SweepStore,
+    dataset_bytes as dataset_bytes,
+    open_store as open_store,
+    run_chunk_task as run_chunk_task,
+)
 from ._sweep import (
     DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE,
     DEFAULT_NUM_SAVE as DEFAULT_NUM_SAVE,

@@ -1,11 +1,30 @@
 """One chunk of a sweep's members: the compiled, batched solve.
 
 `ChunkRunner` compiles one function of a chunk's per-member arrays (model leaves, save
-times, tolerances) -> per-member outputs and solver statistics, sharded over the sweep's
+times, tolerances) -> per-member outputs and solver statistics, split over the sweep's
 devices along the batch axis, and runs it for any chunk of members: one compilation
 serves every chunk (the last is padded by repeating a member; the padding is dropped).
+
+**Per-device loops.** The members of a ``vmap``ped solve step in lockstep: one
+``while_loop`` runs until its slowest member is done. Sharding that one loop over several
+devices (``loop="lockstep"``) makes XLA reduce the loop's condition across devices every
+step, so every device waits for the slowest member of the whole chunk. The default,
+``loop="per_device"``, runs the ``vmap``ped solve under `jax.shard_map`: each device
+solves its own shard of ``chunk_size / devices`` members with its own loop, which ends
+when that shard's slowest member is done (no cross-device communication in the loop).
+
+**Lockstep efficiency.** A loop costs its slowest member's steps for every member it
+carries, so a chunk's work is ``sum over devices (loop steps x members per device)``
+(`ChunkResult.lockstep_steps`, padding included) against the ``sum(num_steps)`` its
+members need: their ratio is the lockstep efficiency (1 = no member waited).
+For the sweep's metadata (written by the store, not here), the attribute names are
+``ds.attrs["lockstep_efficiency"]`` (`lockstep_efficiency` of all chunks' `ChunkResult.stats`)
+and ``ds.attrs["chunks"]`` (JSON list of each chunk's `ChunkResult.stats`, in run order);
+`loop_steps` gives a chunk's loop steps from its members' stored ``num_steps`` alone (for a
+store that keeps ``num_steps`` rather than the `ChunkResult`s).
 """
 
+import time
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -16,14 +35,61 @@ from .._outputs import outputs
 from .._progress import AbstractProgressMeter
 from .._simulate import SolverConfig, solve
 
+#: How a chunk's loop is split over devices (see the module docstring).
+LOOPS = ("per_device", "lockstep")
+
 
 class ChunkResult(NamedTuple):
-    """What a chunk gives for exactly its members (padding dropped)."""
+    """What a chunk gives for exactly its members (padding dropped), plus its loops' cost."""
 
     columns: dict[str, np.ndarray]  # name -> (members, num_save)
     result: np.ndarray  # int (members,): `Solution.result` codes, 0 = success
     finite: np.ndarray  # bool (members,)
     num_steps: np.ndarray  # int (members,)
+    #: int (devices,): steps each device's loop ran (its shard's slowest member, padding
+    #: included; with ``loop="lockstep"`` the chunk's slowest member, on every device).
+    loop_steps: np.ndarray = np.zeros(0, dtype=int)
+    #: members each device's loop carries (``chunk_size / devices``, padding included).
+    lanes: int = 0
+
+    @property
+    def member_steps(self) -> int:
+        """Steps the members need: ``sum(num_steps)``."""
+        return int(np.sum(self.num_steps))
+
+    @property
+    def lockstep_steps(self) -> int:
+        """Member-steps the loops ran: ``sum(loop_steps) * lanes``."""
+        return int(np.sum(self.loop_steps)) * int(self.lanes)
+
+    def stats(self) -> dict:
+        """JSON-ready cost of this chunk (an entry of ``ds.attrs["chunks"]``)."""
+        work = self.lockstep_steps
+        return {
+            "members": len(self.num_steps),
+            "member_steps": self.member_steps,
+            "lockstep_steps": work,
+            "loop_steps": [int(s) for s in self.loop_steps],
+            "lockstep_efficiency": self.member_steps / work if work else None,
+        }
+
+
+def loop_steps(num_steps, chunk_size: int, devices: int, loop: str = "per_device") -> np.ndarray:
+    """Steps each device's loop runs for a chunk whose members take ``num_steps`` (the
+    chunk padded to ``chunk_size`` by repeating its last member, cut into ``devices``
+    contiguous shards): each shard's slowest member, or with ``loop="lockstep"`` the
+    chunk's slowest on every device. From stored ``num_steps`` alone, as `ChunkRunner`."""
+    steps = np.asarray(num_steps, dtype=np.int64)
+    padded = np.concatenate([steps, np.full(chunk_size - len(steps), steps[-1])])
+    per = padded.reshape(devices, -1).max(axis=1)
+    return np.full_like(per, padded.max()) if loop == "lockstep" else per
+
+
+def lockstep_efficiency(stats: list[dict]) -> float | None:
+    """``sum(member steps) / sum(loop steps x members per loop)`` over chunks' stats
+    (`ChunkResult.stats`); None if there were none."""
+    work = sum(s["lockstep_steps"] for s in stats)
+    return sum(s["member_steps"] for s in stats) / work if work else None
 
 
 class _Batch(eqx.Module):
@@ -36,7 +102,7 @@ class _Batch(eqx.Module):
 
 
 def _batched_run(static, solver, adjoint, max_steps: int):
-    """The function of one chunk's dynamic arrays -> per-member outputs, to be jitted."""
+    """The function of one chunk's (or shard's) dynamic arrays -> per-member outputs."""
 
     def one(model_dyn, ts, rtol, atol):
         model = eqx.combine(model_dyn, static)
@@ -51,6 +117,17 @@ def _batched_run(static, solver, adjoint, max_steps: int):
         return eqx.filter_vmap(one)(batch.model, batch.ts, batch.rtol, batch.atol)
 
     return run
+
+
+def _per_device(fn, mesh, spec):
+    """``fn`` under `jax.shard_map`: each device runs it on its own shard of the batch."""
+    shard_map = getattr(jax, "shard_map", None)
+    if shard_map is not None:
+        # check_vma=False: the plan's scan starts from zeros that do not vary over devices.
+        return shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    from jax.experimental.shard_map import shard_map  # JAX < 0.7
+
+    return shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_rep=False)
 
 
 # Compiled executables by structure: a second sweep of the same structure in one process
@@ -72,16 +149,25 @@ def _memory(compiled) -> dict:
 
 
 class ChunkRunner:
-    """Runs chunks of ``sweep``'s members through one compiled, sharded function."""
+    """Runs chunks of ``sweep``'s members through one compiled function over its devices.
 
-    def __init__(self, sweep):
+    ``loop`` is ``"per_device"`` (default: one loop per device, `jax.shard_map`) or
+    ``"lockstep"`` (one loop sharded over the devices); see the module docstring.
+    """
+
+    def __init__(self, sweep, *, loop: str = "per_device"):
+        if loop not in LOOPS:
+            raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
         self.sweep = sweep
+        self.loop = loop
         members = sweep.members
         self._dyn, static = eqx.partition(members.model, eqx.is_array)
         s = members.solver
-        self._fn = _batched_run(static, s.solver, s.adjoint, s.max_steps)
+        fn = _batched_run(static, s.solver, s.adjoint, s.max_steps)
         mesh = jax.sharding.Mesh(np.array(sweep.devices), ("batch",))
-        self._sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+        spec = jax.sharding.PartitionSpec("batch")
+        self._fn = _per_device(fn, mesh, spec) if loop == "per_device" else fn
+        self._sharding = jax.sharding.NamedSharding(mesh, spec)
         leaves = jax.tree.leaves(self._dyn)
         self.key = (
             jax.tree.structure(self._dyn),
@@ -93,6 +179,7 @@ class ChunkRunner:
             sweep.num_save,
             sweep.chunk_size,
             tuple(str(d) for d in sweep.devices),
+            loop,
         )
         self._rtol = np.asarray(members.rtol, dtype=float)
         self._atol = np.asarray(members.atol, dtype=float)
@@ -102,6 +189,15 @@ class ChunkRunner:
     def compiled(self) -> bool:
         """Whether this structure is already compiled in this process."""
         return self.key in _COMPILED
+
+    @property
+    def lanes(self) -> int:
+        """Members per device (``chunk_size / devices``)."""
+        return self.sweep.chunk_size // len(self.sweep.devices)
+
+    def hlo(self) -> str:
+        """The compiled chunk function's optimised HLO text (after `compile`)."""
+        return _COMPILED[self.key][0].as_text()
 
     def _batch(self, index: np.ndarray) -> _Batch:
         b = _Batch(
@@ -116,13 +212,15 @@ class ChunkRunner:
         pad = self.sweep.chunk_size - len(index)
         return np.concatenate([index, np.full(pad, index[-1])]) if pad else index
 
-    def compile(self, progress: AbstractProgressMeter) -> None:
-        """Compile the chunk function (once per structure and process)."""
+    def compile(self, progress: AbstractProgressMeter) -> float:
+        """Compile the chunk function (once per structure and process); returns seconds."""
         sw = self.sweep
+        start = time.perf_counter()
         if self.key not in _COMPILED:
+            loops = "one loop per device" if self.loop == "per_device" else "one lockstep loop"
             with progress.phase(
                 f"compiling the batched solver ({sw.chunk_size} members per chunk, "
-                f"{sw.num_save} saved states each, {len(sw.devices)} device(s))"
+                f"{sw.num_save} saved states each, {len(sw.devices)} device(s), {loops})"
             ):
                 example = self._batch(self._padded(sw.chunks()[0]))
                 compiled = jax.jit(self._fn).lower(example).compile()
@@ -131,6 +229,7 @@ class ChunkRunner:
             with progress.phase("reusing the compiled batched solver"):
                 pass
         self.memory = _COMPILED[self.key][1]
+        return time.perf_counter() - start
 
     def __call__(self, index: np.ndarray) -> ChunkResult:
         """Run the members ``index`` (at most one chunk) and fetch their results."""
@@ -138,9 +237,13 @@ class ChunkRunner:
         out, stats = compiled(self._batch(self._padded(index)))
         k = len(index)
         out, stats = jax.device_get((out, stats))
+        steps = np.asarray(stats["num_steps"])[:k]
+        ndev = len(self.sweep.devices)
         return ChunkResult(
             columns={c: np.asarray(v)[:k] for c, v in out.items()},
             result=np.asarray(stats["result"])[:k],
             finite=np.asarray(stats["finite"])[:k],
-            num_steps=np.asarray(stats["num_steps"])[:k],
+            num_steps=steps,
+            loop_steps=loop_steps(steps, self.sweep.chunk_size, ndev, self.loop),
+            lanes=self.lanes,
         )

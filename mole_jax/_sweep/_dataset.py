@@ -3,6 +3,7 @@
 import json
 import math
 import pathlib
+import warnings
 
 import numpy as np
 
@@ -56,13 +57,15 @@ COLUMNS = (*TRAJECTORY_COLUMNS, *EXTRA_COLUMNS)
 _CSV_SOURCE = {"work": "total_work"}
 
 
-def _coord(values: list) -> np.ndarray:
+def coordinate(values: list) -> np.ndarray:
+    """A swept key's values as a coordinate: floats, else text (lists as JSON)."""
     if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
         return np.asarray(values, dtype=float)
     return np.asarray([v if isinstance(v, str) else json.dumps(v) for v in values], dtype=object)
 
 
-def _key_attrs(name: str) -> dict:
+def key_attrs(name: str) -> dict:
+    """A swept key's coordinate attributes: its unit and meaning."""
     key = BY_NAME[name]
     return {"units": key.unit, "long_name": key.meaning}
 
@@ -74,80 +77,200 @@ def member_metrics(o: dict[str, np.ndarray]) -> dict[str, float]:
     return {k: (np.nan if v is None else v) for k, v in m.items()}
 
 
-def dataset(sw, cols, status, num_steps, memory, timing):
-    """The results of a finished `Sweep` as an `xarray.Dataset`."""
-    import xarray as xr
+def chunk_metrics(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """`member_metrics` of a block of members at once: each column ``(k, num_save)`` ->
+    each metric ``(k,)`` (NaN where undefined); equal, member by member, to
+    `member_metrics` (the same reductions, along the last axis)."""
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: open-loop members
+        err = columns["tracking_error"]
+        has_plan = np.any(np.isfinite(err), axis=-1)
 
-    from .. import __version__
+        def finite_max(a):
+            fin = np.isfinite(a)
+            m = np.max(np.where(fin, a, -np.inf), axis=-1)
+            return np.where(np.any(fin, axis=-1), m, np.nan)
 
+        theta = columns["theta"][:, -1]
+        return {
+            "final_x": columns["x"][:, -1].astype(float),
+            "final_y": columns["y"][:, -1].astype(float),
+            "final_theta": theta.astype(float),
+            "final_theta_deg": np.rad2deg(theta).astype(float),
+            "max_Rc_over_R": finite_max(columns["Rc_over_R"]),
+            "mean_Rc_over_R": np.where(has_plan, np.nanmean(columns["Rc_over_R"], axis=-1), np.nan),
+            "max_F_over_P": finite_max(np.abs(columns["F_over_P"])),
+            "max_FM_over_P": finite_max(np.abs(columns["FM_over_P"])),
+            "rms_error": np.where(has_plan, np.sqrt(np.mean(err**2, axis=-1)), np.nan),
+            "max_error": np.where(has_plan, np.max(err, axis=-1), np.nan),
+            "max_P": np.max(columns["P"], axis=-1),
+            "max_F": finite_max(np.abs(columns["F"])),
+            "max_M": finite_max(np.abs(columns["M"])),
+            "work": columns["work"][:, -1].astype(float),
+            "dissipation": columns["dissipation"][:, -1].astype(float),
+        }
+
+
+def status_messages(result: np.ndarray, finite: np.ndarray) -> np.ndarray:
+    """Per member: ``"ok"``, or why the solve failed (object array of str)."""
+    from .._simulate import result_message
+
+    return np.asarray(
+        [
+            result_message(int(r)) if r != 0 else ("ok" if f else "non-finite state (NaN or inf)")
+            for r, f in zip(result, finite, strict=True)
+        ],
+        dtype=object,
+    )
+
+
+def chunk_summaries(sw, index: np.ndarray, r) -> dict[str, np.ndarray]:
+    """The per-member variables (`SUMMARY_UNITS`, ``status``, ``warnings``) of members
+    ``index`` from their `ChunkResult` ``r``: each ``(len(index),)``."""
+    m = chunk_metrics(r.columns)
+    out = {}
+    for name in SUMMARY_UNITS:
+        if name == "duration":
+            v = np.asarray(sw.members.duration, dtype=float)[index]
+        elif name == "path_length":
+            v = np.asarray(sw.members.path_length, dtype=float)[index]
+        elif name == "num_steps":
+            v = np.asarray(r.num_steps, dtype=np.int64)
+        else:
+            v = np.asarray(m[_SUMMARY_SOURCE.get(name, name)], dtype=float)
+        out[name] = v
+    out["status"] = status_messages(r.result, r.finite)
+    out["warnings"] = np.asarray(
+        ["; ".join(sw.members.warnings[int(i)]) for i in index], dtype=object
+    )
+    return out
+
+
+#: Per-member variables that are not numbers.
+TEXT_VARIABLES = ("status", "warnings")
+
+
+def variable_attrs(name: str) -> dict:
+    """The attributes of a sweep variable (a trajectory column or a per-member one)."""
+    if name in UNITS and name not in SUMMARY_UNITS:
+        attrs = {"units": UNITS[name]}
+        if name == "t":
+            attrs["long_name"] = "time of each saved state, s (progress * duration)"
+        return attrs
+    if name in SUMMARY_UNITS:
+        return {"units": SUMMARY_UNITS[name], "long_name": f"per member: {name}"}
+    if name == "status":
+        return {"long_name": "solver status: 'ok' or why the member failed"}
+    if name == "warnings":
+        return {"long_name": "per member: configuration warnings ('' where none)"}
+    raise KeyError(name)
+
+
+def member_layout(sw) -> tuple[list[str], tuple[int, ...], dict]:
+    """The member dimensions, their shape and coordinates (with ``progress``): one
+    dimension per swept key (grid) or one ``member`` dimension (zip)."""
     spec = sw.spec
     keys = list(spec.axes)
-    n = sw.num_save
     if spec.mode == "grid":
         dims = keys
         shape = tuple(len(spec.axes[k]) for k in keys)
-        coords = {k: (k, _coord(spec.axes[k]), _key_attrs(k)) for k in keys}
+        coords = {k: (k, coordinate(spec.axes[k]), key_attrs(k)) for k in keys}
     else:
         dims = ["member"]
         shape = (sw.size,)
         coords = {"member": ("member", np.arange(sw.size))}
-        coords.update({k: ("member", _coord(spec.axes[k]), _key_attrs(k)) for k in keys})
+        coords.update({k: ("member", coordinate(spec.axes[k]), key_attrs(k)) for k in keys})
     coords["progress"] = (
         "progress",
-        np.linspace(0.0, 1.0, n),
+        np.linspace(0.0, 1.0, sw.num_save),
         {
             "units": "1",
             "long_name": "fraction of the run's duration, t / t_end (each member saves at "
             "t = progress * duration)",
         },
     )
-    data = {}
-    for c in COLUMNS:
-        data[c] = ([*dims, "progress"], cols[c].reshape(*shape, n), {"units": UNITS[c]})
-    per = [member_metrics({c: cols[c][i] for c in COLUMNS}) for i in range(sw.size)]
-    for name, unit in SUMMARY_UNITS.items():
-        if name == "duration":
-            v = np.asarray(sw.members.duration, dtype=float)
-        elif name == "path_length":
-            v = np.asarray(sw.members.path_length, dtype=float)
-        elif name == "num_steps":
-            v = np.asarray(num_steps)
-        else:
-            v = np.array([m[_SUMMARY_SOURCE.get(name, name)] for m in per], dtype=float)
-        data[name] = (dims, v.reshape(shape), {"units": unit, "long_name": f"per member: {name}"})
-    data["status"] = (
-        dims,
-        np.asarray(status, dtype=object).reshape(shape),
-        {"long_name": "solver status: 'ok' or why the member failed"},
-    )
-    warnings = ["; ".join(w) for w in sw.members.warnings]
-    data["warnings"] = (
-        dims,
-        np.asarray(warnings, dtype=object).reshape(shape),
-        {"long_name": "per member: configuration warnings ('' where none)"},
-    )
-    data["t"][2]["long_name"] = "time of each saved state, s (progress * duration)"
-    attrs = {
+    return dims, shape, coords
+
+
+def sweep_attrs(sw) -> dict:
+    """The dataset attributes known before the sweep runs."""
+    from .. import __version__
+
+    spec = sw.spec
+    return {
         "title": "mole_jax parametric sweep",
         "mole_jax_version": __version__,
         "configuration": json.dumps(sw.resolved_base),
         "sweep": spec.to_json(),
         "sweep_mode": spec.mode,
-        "swept_keys": json.dumps(keys),
+        "swept_keys": json.dumps(list(spec.axes)),
         "num_members": sw.size,
-        "num_save": n,
+        "num_save": sw.num_save,
         "num_devices": len(sw.devices),
         "devices": json.dumps([str(d) for d in sw.devices]),
+    }
+
+
+def result_attrs(status, texts, memory: dict, timing: dict, lockstep: float) -> dict:
+    """The dataset attributes known when the sweep has run, in the dataset's order
+    (``status`` and ``texts``: each member's status and warnings; ``lockstep``:
+    `lockstep_efficiency`)."""
+    return {
         "num_failed": int(sum(s != "ok" for s in status)),
-        "num_warnings": int(sum(bool(w) for w in warnings)),
+        "num_warnings": int(sum(bool(w) for w in texts)),
         "memory": json.dumps(memory),
         "bytes_per_member": memory["bytes_per_member"],
         "timing": json.dumps(timing),
+        "lockstep_efficiency": lockstep,
         "alignment": "members share the progress axis (t / t_end); t, s_ref (planned arc "
         "length, m) and x_ref (planned depth, m) are variables on it",
         "units": "SI (m, kg, s, N, rad); DLS in deg/30 m",
     }
+
+
+def dataset(sw, cols, summaries, memory, timing, *, summaries_only: bool = False):
+    """The results of a finished `Sweep` as an `xarray.Dataset`, from every member's
+    trajectory columns ``cols`` (name -> ``(members, num_save)``; ignored with
+    ``summaries_only``) and per-member variables ``summaries`` (`chunk_summaries`)."""
+    import xarray as xr
+
+    dims, shape, coords = member_layout(sw)
+    n = sw.num_save
+    data = {}
+    if summaries_only:
+        del coords["progress"]
+    else:
+        for c in COLUMNS:
+            data[c] = ([*dims, "progress"], cols[c].reshape(*shape, n), variable_attrs(c))
+    for name in (*SUMMARY_UNITS, *TEXT_VARIABLES):
+        data[name] = (dims, np.asarray(summaries[name]).reshape(shape), variable_attrs(name))
+    attrs = sweep_attrs(sw)
+    lockstep = lockstep_efficiency(summaries["num_steps"], sw.chunks(), sw.chunk_size)
+    attrs.update(result_attrs(summaries["status"], summaries["warnings"], memory, timing, lockstep))
     return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def lockstep_efficiency(num_steps, chunks: list[np.ndarray], chunk_size: int) -> float:
+    """Member steps over the steps the chunks cost: ``sum(num_steps) / sum over chunks of
+    (max num_steps in the chunk * chunk_size)`` (members of a chunk step in lockstep, and a
+    padded chunk costs a full one), 1 where every member takes as many steps."""
+    num_steps = np.asarray(num_steps)
+    cost = sum(int(np.max(num_steps[i], initial=0)) * chunk_size for i in chunks)
+    return float(np.sum(num_steps) / cost) if cost else 1.0
+
+
+def _item(v):
+    return v.item() if hasattr(v, "item") else v
+
+
+def summary_rows(keys, values, per, start: int = 0) -> tuple[list[str], list[list]]:
+    """Rows of ``summary.csv`` for a block of members from ``start``: ``values`` (swept
+    key -> the block's values) and ``per`` (per-member variable -> the block's values)."""
+    header = [*keys, *SUMMARY_CSV_COLUMNS, "member"]
+    k = len(per["status"])
+    cols = [values[key] for key in keys] + [per[_CSV_SOURCE.get(c, c)] for c in SUMMARY_CSV_COLUMNS]
+    rows = [[_item(col[i]) for col in cols] + [start + i] for i in range(k)]
+    return header, rows
 
 
 def member_table(ds) -> tuple[list[str], list[list]]:
@@ -155,20 +278,17 @@ def member_table(ds) -> tuple[list[str], list[list]]:
     index (last, so the first columns are the swept keys as README.md says)."""
     keys = json.loads(ds.attrs["swept_keys"])
     flat = ds.stack(_m=list(ds["status"].dims)) if ds["status"].ndim > 1 else ds
-    dim = flat["status"].dims[0]
-    rows = []
-    for i in range(flat.sizes[dim]):
-        row = []
-        for k in keys:
-            v = flat[k].values[i]
-            row.append(v.item() if hasattr(v, "item") else v)
-        for c in SUMMARY_CSV_COLUMNS:
-            v = flat[_CSV_SOURCE.get(c, c)].values[i]
-            v = v.item() if hasattr(v, "item") else v
-            row.append(v)
-        row.append(i)
-        rows.append(row)
-    return [*keys, *SUMMARY_CSV_COLUMNS, "member"], rows
+    values = {k: flat[k].values for k in keys}
+    names = {_CSV_SOURCE.get(c, c) for c in SUMMARY_CSV_COLUMNS}
+    per = {name: flat[name].values for name in names}
+    return summary_rows(keys, values, per)
+
+
+def csv_cell(v):
+    """A ``summary.csv`` cell: floats to 10 significant digits, non-finite ones empty."""
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else f"{v:.10g}"
+    return v
 
 
 def write_summary_csv(ds, path: pathlib.Path) -> None:
@@ -179,14 +299,7 @@ def write_summary_csv(ds, path: pathlib.Path) -> None:
         w = csv.writer(f)
         w.writerow(header)
         for row in rows:
-            w.writerow(
-                [
-                    ""
-                    if isinstance(v, float) and not math.isfinite(v)
-                    else (f"{v:.10g}" if isinstance(v, float) else v)
-                    for v in row
-                ]
-            )
+            w.writerow([csv_cell(v) for v in row])
 
 
 def write_netcdf(ds, path: pathlib.Path) -> str:

@@ -29,6 +29,8 @@ class SweepSpec:
       ``solver.save_interval`` if given, else `DEFAULT_NUM_SAVE`).
     - `chunk_size`: members per compiled batch (default `DEFAULT_CHUNK_SIZE`, at most the
       number of members), rounded up to a multiple of the device count.
+    - `summaries_only`: keep per-member variables only, no trajectories (for very large
+      sweeps).
     """
 
     base: dict
@@ -36,6 +38,7 @@ class SweepSpec:
     mode: str = "grid"
     num_save: int | None = None
     chunk_size: int | None = None
+    summaries_only: bool = False
 
     @property
     def size(self) -> int:
@@ -106,7 +109,8 @@ _OPTIONS = {"num_save": 2, "chunk_size": 1}  # option -> its minimum
 def load_sweep(path: str | pathlib.Path) -> SweepSpec:
     """Read a sweep file: a run configuration (inline, or ``base = "run.toml"`` relative to
     the sweep file, with inline tables overriding it) plus a ``[sweep]`` table of dotted
-    keys -> value lists and the options ``mode``, ``num_save``, ``chunk_size``."""
+    keys -> value lists and the options ``mode``, ``num_save``, ``chunk_size``,
+    ``summaries_only``."""
     path = pathlib.Path(path)
     raw = read_toml(path)
     sweep_t = raw.pop("sweep", None)
@@ -131,6 +135,11 @@ def load_sweep(path: str | pathlib.Path) -> SweepSpec:
             if isinstance(v, bool) or not isinstance(v, int) or v < least:
                 raise SweepError(f"{path}: sweep.{opt} must be an integer >= {least}, got {v!r}")
             options[opt] = v
+    if "summaries_only" in sweep_t:
+        v = sweep_t.pop("summaries_only")
+        if not isinstance(v, bool):
+            raise SweepError(f"{path}: sweep.summaries_only must be true or false, got {v!r}")
+        options["summaries_only"] = v
     spec = SweepSpec(base=raw, axes=_flatten(sweep_t), mode=mode, **options)
     try:
         check_spec(spec)

@@ -23,6 +23,7 @@ narrow peak (``F_over_P`` spikes where the plan changes segment) is caught only 
 ``num_save`` resolves it: use a few hundred saved states for a 5,000 s run.
 """
 
+import concurrent.futures
 import copy
 import dataclasses
 import math
@@ -46,9 +47,9 @@ from .._config import (
 )
 from .._dynamics import N_STATE
 from .._progress import AbstractProgressMeter, QuietProgressMeter, TextProgressMeter
-from .._simulate import result_message
 from ._batch import ChunkRunner
-from ._dataset import COLUMNS, dataset
+from ._dataset import COLUMNS, chunk_summaries, dataset
+from ._order import ORDERS, run_order
 from ._spec import SweepError, SweepSpec, check_spec
 
 #: Default number of saved states per member when the base gives no ``solver.save_interval``
@@ -74,6 +75,8 @@ class Sweep:
     chunk_size: int
     devices: list
     resolved_base: dict
+    #: Member indices in the order they run (`run_order`: by expected cost); None: as given.
+    order: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -89,9 +92,14 @@ class Sweep:
         return self.num_save * (N_STATE + len(COLUMNS) + 1) * 8
 
     def chunks(self) -> list[np.ndarray]:
-        """The members of each chunk, in the order they run (indices into the members)."""
+        """The members of each chunk, in the order they run (indices into the members).
+
+        Consecutive runs of `order`: members of similar expected cost share a chunk, so
+        a chunk's indices need not be contiguous nor increasing.
+        """
         n, c = self.size, self.chunk_size
-        return [np.arange(a, min(a + c, n)) for a in range(0, n, c)]
+        order = np.arange(n) if self.order is None else self.order
+        return [order[a : a + c] for a in range(0, n, c)]
 
     def ts(self, index) -> np.ndarray:
         """Save times of members ``index``: ``linspace(0, T_i, num_save)``, s."""
@@ -103,8 +111,40 @@ class Sweep:
         i = range(self.size)[i]
         return load_run(with_values(self.spec.base, self.spec.member_values(i)), name=f"member {i}")
 
-    def run(self, progress: AbstractProgressMeter | None = None):
-        return _run(self, progress or QuietProgressMeter())
+    def run(
+        self,
+        progress: AbstractProgressMeter | None = None,
+        *,
+        store: str | pathlib.Path | None = None,
+        resume: bool = False,
+        summaries_only: bool | None = False,
+        workers: int | None = None,
+        scheduler: str | None = None,
+    ):
+        """Run the sweep; returns its `xarray.Dataset` (see `sweep`).
+
+        With ``store`` (a ``.zarr`` path), each chunk is written into the zarr store as it
+        finishes and the dataset is opened from it at the end (memory bounded by one
+        chunk); ``resume``: continue a store an earlier run of the same sweep left
+        unfinished, running only its chunks not yet done. ``summaries_only``: per-member
+        variables only, no trajectories (None, resuming: as the store was made).
+        ``workers`` or ``scheduler``: run the chunks as Dask tasks (a local cluster of that
+        many worker processes, or the scheduler at that address) that write into
+        ``store``.
+        """
+        progress = progress or QuietProgressMeter()
+        distributed = workers is not None or scheduler is not None
+        if store is None:
+            if resume or distributed:
+                what = "resume" if resume else "a sweep on Dask"
+                raise SweepError(f"sweep: {what} needs a store (a .zarr path)")
+            return _run(self, progress, _InMemory(self, bool(summaries_only)))
+        from ._store import open_store
+
+        sink = open_store(store, self, resume=resume, summaries_only=summaries_only)
+        if distributed:
+            return _run_on_dask(self, progress, sink, workers, scheduler)
+        return _run(self, progress, sink)
 
 
 def _spec_of(base, axes, mode, num_save, chunk_size) -> SweepSpec:
@@ -139,13 +179,19 @@ def prepare(
     num_save: int | None = None,
     chunk_size: int | None = None,
     devices: Sequence | None = None,
+    order: str = "cost",
 ) -> Sweep:
     """Validate a sweep and build its batched members (no integration yet).
 
     ``base`` may be a `SweepSpec` (then the other arguments override its options), a run
     configuration dict, a TOML path, or None (Table 2 defaults). Raises `SweepError` /
     `ConfigError` with a one-line message naming the key (and the member, for a bad value).
+    ``devices`` default to ``jax.devices()`` (one per core on CPU: see `mole_jax._devices`);
+    ``order`` is ``"cost"`` (members sorted into chunks by expected solver cost) or
+    ``"given"``.
     """
+    if order not in ORDERS:
+        raise SweepError(f"sweep: order must be one of {ORDERS}, got {order!r}")
     spec = _spec_of(base, axes, mode, num_save, chunk_size)
     check_spec(spec)
     try:
@@ -184,6 +230,7 @@ def prepare(
         chunk_size=chunk,
         devices=devices,
         resolved_base=resolved_base,
+        order=run_order(members, order),
     )
 
 
@@ -196,6 +243,9 @@ def sweep(
     chunk_size: int | None = None,
     devices: Sequence | None = None,
     progress: AbstractProgressMeter | bool | None = None,
+    store: str | pathlib.Path | None = None,
+    resume: bool = False,
+    summaries_only: bool | None = None,
 ):
     """Run a parametric sweep and return its results as an `xarray.Dataset`.
 
@@ -211,6 +261,13 @@ def sweep(
     - `chunk_size`: members per compiled batch (see `SweepSpec`).
     - `devices`: devices to shard each chunk over (default ``jax.devices()``).
     - `progress`: an `AbstractProgressMeter`, or True for text on stderr.
+    - `store`: a zarr store path (``.zarr``): each chunk is written into it as it
+      finishes, so memory holds one chunk, and the dataset is read from it (lazily);
+      None: the results are held in memory.
+    - `resume`: continue the ``store`` an interrupted run of this same sweep left,
+      running only the chunks not yet in it (`SweepError` if it was another sweep's).
+    - `summaries_only`: per-member variables only, no trajectories (default: the spec's
+      ``summaries_only``, False).
 
     **Returns:** an `xarray.Dataset` with dimensions ``(*swept keys, "progress")``:
     variables named as the trajectory columns (`mole_jax.TRAJECTORY_COLUMNS` and
@@ -225,41 +282,90 @@ def sweep(
     )
     if progress is True:
         progress = TextProgressMeter()
-    return prepared.run(progress or None)
+    if summaries_only is None:
+        summaries_only = prepared.spec.summaries_only
+    return prepared.run(progress or None, store=store, resume=resume, summaries_only=summaries_only)
 
 
-def _run(sw: Sweep, progress: AbstractProgressMeter):
+class _InMemory:
+    """Every member's results in memory (the sink of a sweep run without a store): the
+    same interface as `SweepStore`, for sweeps whose results fit in memory."""
+
+    def __init__(self, sw: Sweep, summaries_only: bool):
+        self.sweep = sw
+        self.summaries_only = summaries_only
+        n, size = sw.num_save, sw.size
+        self._cols = {} if summaries_only else {c: np.empty((size, n)) for c in COLUMNS}
+        self._summaries: dict[str, np.ndarray] = {}
+
+    def done_chunks(self) -> set[int]:
+        return set()
+
+    def write_chunk(self, chunk_index: int, index: np.ndarray, result) -> None:
+        for c, a in self._cols.items():
+            a[index] = result.columns[c]
+        for name, v in chunk_summaries(self.sweep, index, result).items():
+            if name not in self._summaries:
+                self._summaries[name] = np.empty(self.sweep.size, dtype=v.dtype)
+            self._summaries[name][index] = v
+
+    def finish(self, timing: dict, memory: dict):
+        return dataset(
+            self.sweep,
+            self._cols,
+            self._summaries,
+            memory,
+            timing,
+            summaries_only=self.summaries_only,
+        )
+
+
+def _run(sw: Sweep, progress: AbstractProgressMeter, sink):
+    """Run the chunks ``sink`` has not recorded as done, one at a time, writing each
+    into ``sink`` (a `SweepStore` or `_InMemory`) as it finishes; returns its dataset."""
     start = time.perf_counter()
-    n = sw.num_save
+    chunks = sw.chunks()
+    done = sink.done_chunks()
+    todo = [ci for ci in range(len(chunks)) if ci not in done]
     runner = ChunkRunner(sw)
     t_compile = time.perf_counter()
-    runner.compile(progress)
+    if todo:
+        runner.compile(progress)
     t_compile = time.perf_counter() - t_compile
 
-    cols = {c: np.empty((sw.size, n)) for c in COLUMNS}
-    result = np.zeros(sw.size, dtype=int)
-    finite = np.zeros(sw.size, dtype=bool)
-    num_steps = np.zeros(sw.size, dtype=int)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t_run = time.perf_counter()
-    done = 0
-    chunks = sw.chunks()
-    progress.init(f"sweep of {sw.size} members", total=len(chunks), unit="chunks")
-    for ci, index in enumerate(chunks):
-        r = runner(index)
-        for c in COLUMNS:
-            cols[c][index] = r.columns[c]
-        result[index], finite[index], num_steps[index] = r.result, r.finite, r.num_steps
-        done += len(index)
-        elapsed = time.perf_counter() - t_run
-        progress.step(ci + 1, f"{done}/{sw.size} members, {elapsed / done * 1e3:.1f} ms/member")
+    t_write = 0.0
+    members = sum(len(chunks[ci]) for ci in done)
+    ran = 0
+    label = f"sweep of {sw.size} members" + (f", {len(done)} chunk(s) done before" if done else "")
+    progress.init(label, total=len(chunks), unit="chunks")
+
+    def write(ci, index, r) -> float:
+        t = time.perf_counter()
+        sink.write_chunk(ci, index, r)
+        return time.perf_counter() - t
+
+    # Chunk i is written in a thread while chunk i + 1 runs: at most two chunks' results
+    # are held, and the solve does not wait for the disk.
+    with concurrent.futures.ThreadPoolExecutor(1) as writer:
+        pending = None
+        for step, ci in enumerate(todo, start=len(done) + 1):
+            index = chunks[ci]
+            r = runner(index)
+            if pending is not None:
+                t_write += pending.result()
+            pending = writer.submit(write, ci, index, r)
+            members += len(index)
+            ran += len(index)
+            elapsed = time.perf_counter() - t_run
+            info = f"{members}/{sw.size} members, {elapsed / ran * 1e3:.1f} ms/member"
+            progress.step(step, info)
+        if pending is not None:
+            t_write += pending.result()
     progress.close()
     t_run = time.perf_counter() - t_run
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    status = [
-        result_message(int(r)) if r != 0 else ("ok" if f else "non-finite state (NaN or inf)")
-        for r, f in zip(result, finite, strict=True)
-    ]
     mem = runner.memory
     chunk = sw.chunk_size
     memory = {
@@ -272,5 +378,28 @@ def _run(sw: Sweep, progress: AbstractProgressMeter):
         "max_rss_increase_bytes": max(rss1 - rss0, 0) * 1024,
         "max_rss_bytes": rss1 * 1024,
     }
-    timing = {"compile_s": t_compile, "run_s": t_run, "total_s": time.perf_counter() - start}
-    return dataset(sw, cols, status, num_steps, memory, timing)
+    timing = {
+        "compile_s": t_compile,
+        "run_s": t_run,
+        "write_s": t_write,
+        "resumed_chunks": len(done),
+    }
+    timing["total_s"] = time.perf_counter() - start
+    return sink.finish(timing, memory)
+
+
+def _run_on_dask(sw: Sweep, progress, store, workers, scheduler):
+    """Run the chunks ``store`` has not recorded as done as Dask tasks; its dataset."""
+    from ._distributed import run_on_dask
+
+    start = time.perf_counter()
+    resumed = len(store.done_chunks())
+    stats = run_on_dask(sw, store, workers=workers, scheduler=scheduler, progress=progress)
+    memory = {
+        "bytes_per_member": sw.bytes_per_member,
+        "chunk_size": sw.chunk_size,
+        "num_chunks": sw.num_chunks,
+        "chunk_saved_bytes": sw.bytes_per_member * sw.chunk_size,
+    }
+    timing = {**stats, "resumed_chunks": resumed, "total_s": time.perf_counter() - start}
+    return store.finish(timing, memory)

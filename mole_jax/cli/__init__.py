@@ -77,7 +77,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mole-jax {args.command}: error: {e}", file=sys.stderr)
         return 2 if isinstance(e, ConfigError) else 3
     except KeyboardInterrupt:
-        print(f"mole-jax {args.command}: interrupted; nothing written", file=sys.stderr)
+        if args.command == "sweep":
+            # The streamed store keeps every finished chunk, by design.
+            what = "finished chunks are kept in sweep.zarr: continue with --resume"
+        else:
+            what = "nothing written"
+        print(f"mole-jax {args.command}: interrupted; {what}", file=sys.stderr)
         return 130
 
 

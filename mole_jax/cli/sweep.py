@@ -1,4 +1,5 @@
-"""``mole-jax sweep SWEEP.toml [--out DIR] [--force] [--quiet]``: a batched sweep."""
+"""``mole-jax sweep SWEEP.toml [--out DIR] [--force] [--quiet] [--resume] [--summaries-only]
+[--netcdf/--no-netcdf]``: a batched sweep, streamed to a zarr store."""
 
 import argparse
 import pathlib
@@ -19,19 +20,25 @@ it) plus a [sweep] table:
     # "soil.k1" = [[1.0, 100.0, 1.0]]      # list keys take a list of lists
     # num_save = 201                       # saved states per member (all members alike)
     # chunk_size = 256                     # members per compiled batch
+    # summaries_only = false                # true: per-member summaries, no trajectories
 
 Members that last different times save at t = progress * duration (progress 0..1), so
 all share the progress axis; t, the planned arc length s_ref and planned depth x_ref are
-variables on it. Writes into --out: sweep.nc (xarray Dataset: one dimension per swept
-key, plus progress), summary.csv (one row per member: its swept values, then
-final_x, final_y, final_theta, max_Rc_over_R, max_F_over_P, rms_error, max_P, work,
-status, ...), sweep_depth.png (Rc/R and F/P against depth per member) and
-sweep_metrics.png (metrics against the swept values). A member whose solver fails does
-not fail the others; its status says why.
+variables on it. Writes into --out: sweep.zarr (zarr v3, written chunk by chunk as the
+sweep runs, so memory holds a chunk or two; --resume after a crash runs only the chunks
+not yet in it), sweep.nc (the same xarray Dataset: one dimension per swept key, plus
+progress; for datasets under 200 MB unless --netcdf/--no-netcdf), summary.csv (one
+row per member: its swept values, then final_x, final_y, final_theta, max_Rc_over_R,
+max_F_over_P, rms_error, max_P, work, status, ...), sweep_depth.png (Rc/R and F/P
+against depth per member) and sweep_metrics.png (metrics against the swept values; the
+plots with trajectories under 200 MB). A member whose solver fails does not fail the
+others; its status says why.
 """
 
 #: Members' plan warnings shown after the sweep (the rest are in sweep.nc).
 _SHOWN_WARNINGS = 3
+#: ``sweep.nc`` is written (and the dataset loaded for the plots) below this size, bytes.
+_NETCDF_AUTO_BYTES = 200 * 10**6
 #: Members are validated as arrays (about 0.06 s for 10,000 once warm): the phase shows
 #: from this many.
 _SHOW_VALIDATION = 200
@@ -51,51 +58,137 @@ def add_parser(sub) -> None:
         help="run configuration plus a [sweep] table",
     )
     add_output_arguments(p)
+    # The zarr store: streamed, resumable, summaries only.
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the sweep an interrupted run left in --out DIR (DIR/sweep.zarr): run "
+        "only its chunks not yet written; refused if DIR's store is another sweep's",
+    )
+    p.add_argument(
+        "--summaries-only",
+        action="store_true",
+        help="keep per-member summaries only (final_x, max_F_over_P, ..., status), no "
+        "trajectories: for very large sweeps (also [sweep] summaries_only = true)",
+    )
+    p.add_argument(
+        "--netcdf",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also write sweep.nc (default: when the dataset is under "
+        f"{_NETCDF_AUTO_BYTES // 10**6} MB)",
+    )
+    # Beyond one process: the chunks as Dask tasks (dask is imported only with these).
+    dask = p.add_mutually_exclusive_group()
+    dask.add_argument(
+        "--workers",
+        type=_positive_int,
+        metavar="N",
+        help="run the chunks on a local Dask cluster of N worker processes (needs "
+        "pip install 'mole_jax[distributed]')",
+    )
+    dask.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the chunks on a running Dask scheduler, e.g. tcp://HOST:8786 (dask "
+        "scheduler + dask worker, or dask-jobqueue on SLURM); --out must be on a file "
+        "system the workers share",
+    )
     p.set_defaults(func=run)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return n
 
 
 def run(args) -> int:
     import json
 
+    from .._io import OutputError
     from .._plot import plot_sweep
     from .._progress import QuietProgressMeter
-    from .._sweep import load_sweep, prepare, write_netcdf, write_summary_csv
+    from .._sweep import (
+        STORE_NAME,
+        dataset_bytes,
+        load_sweep,
+        open_store,
+        prepare,
+        write_netcdf,
+    )
 
-    output = resolve_output(args, "sweep")
+    if args.resume:
+        # The folder holds the store of the run being resumed: not empty, by design.
+        output = resolve_output(argparse.Namespace(**{**vars(args), "force": True}), "sweep")
+        if not (output.path / STORE_NAME / "zarr.json").is_file():
+            raise OutputError(
+                f"--resume: {output.path} has no sweep store ({STORE_NAME}) to resume; run "
+                "without --resume to start the sweep"
+            )
+    else:
+        output = resolve_output(args, "sweep")
     meter = output.meter
     spec = load_sweep(args.sweep_file)
+    # Resuming without asking either way: as the store was made.
+    asked = args.summaries_only or spec.summaries_only
+    summaries_only = True if asked else (None if args.resume else False)
     validating = meter if spec.size >= _SHOW_VALIDATION else QuietProgressMeter()
     with validating.phase(f"validating {spec.size} members of {args.sweep_file}"):
         sw = prepare(spec)
     if not args.quiet:
         mb = sw.bytes_per_member / 1e6
+        saved = "summaries only" if asked else f"{mb:.3g} MB of saved arrays per member"
         print(
             f"sweep: {sw.size} members ({spec.mode}: {', '.join(spec.axes)}), "
             f"{sw.num_save} saved states each, {sw.num_chunks} chunk(s) of {sw.chunk_size} "
-            f"on {len(sw.devices)} device(s); {mb:.3g} MB of saved arrays per member"
+            f"on {len(sw.devices)} device(s); {saved}"
         )
-    ds = sw.run(progress=meter)
+    store = output.path / STORE_NAME
+    output.path.mkdir(parents=True, exist_ok=True)
+    options = {
+        k: getattr(args, k) for k in ("workers", "scheduler") if getattr(args, k, None) is not None
+    }
+    ds = sw.run(
+        progress=meter, store=store, resume=args.resume, summaries_only=summaries_only, **options
+    )
+    summaries_only = "x" not in ds.variables
+    small = dataset_bytes(sw, summaries_only) < _NETCDF_AUTO_BYTES
+    netcdf = small if args.netcdf is None else args.netcdf
+    written = [STORE_NAME]
     with output.stage() as stage:
-        engine = write_netcdf(ds, stage / "sweep.nc")
-        write_summary_csv(ds, stage / "summary.csv")
-        plot_sweep(ds, stage)
+        if small:
+            ds = ds.load()  # the plots read members one by one: from memory, not the store
+        if netcdf:
+            engine = write_netcdf(ds, stage / "sweep.nc")
+            written.append(f"sweep.nc [{engine}]")
+        # From the store, a block of members at a time: not from a dataset in memory.
+        open_store(store, sw, resume=True, summaries_only=None).write_summary_csv(
+            stage / "summary.csv"
+        )
+        written.append("summary.csv")
+        if not summaries_only and small:
+            written.extend(plot_sweep(ds, stage))
 
     failed = int(ds.attrs["num_failed"])
     mem = json.loads(ds.attrs["memory"])
     timing = json.loads(ds.attrs["timing"])
+    print(f"wrote {output.path}/ ({', '.join(written)})")
+    resumed = timing.get("resumed_chunks", 0)
     print(
-        f"wrote {output.path}/ (sweep.nc [{engine}], summary.csv, sweep_depth.png, "
-        f"sweep_metrics.png)"
-    )
-    print(
-        f"  {sw.size} members, {failed} failed; {timing['run_s']:.2f} s run + "
-        f"{timing['compile_s']:.1f} s compile; {mem['bytes_per_member'] / 1e3:.1f} kB saved "
-        f"per member"
+        f"  {sw.size} members, {failed} failed; {timing.get('run_s', 0.0):.2f} s run + "
+        f"{timing.get('compile_s', 0.0):.1f} s compile + {timing.get('write_s', 0.0):.2f} s "
+        f"write; {mem['bytes_per_member'] / 1e3:.1f} kB saved per member"
         + (
             f", XLA peak ~{mem['xla_peak_bytes_per_member'] / 1e3:.1f} kB per member"
             if mem.get("xla_peak_bytes_per_member")
             else ""
         )
+        + (f"; {resumed} chunk(s) were already in the store" if resumed else "")
     )
     _print_warnings(ds)
     return 0
@@ -121,7 +214,7 @@ def _print_warnings(ds) -> None:
 
     from .._sweep import flat_members
 
-    flat = flat_members(ds)
+    flat = flat_members(ds[["status", "warnings"]])  # not the trajectories, which may be large
     texts = [str(w) for w in flat["warnings"].values]
     hit = [i for i, w in enumerate(texts) if w]
     if not hit:

@@ -1,0 +1,150 @@
+"""End to end: `mole-jax sweep` of Table 2 members, against the kernel and serial scipy.
+
+    python benchmarks/sweep_e2e.py [--sizes 16,1024,10000] [--out results/sweep_e2e.json]
+
+For each size N, a grid over ``plan.radius`` x ``plan.speed`` (N members; default
+tolerances, 201 saved states) runs through the real command line in a fresh process, twice
+against one empty compilation cache (``MOLE_JAX_CACHE_DIR``): cold (compiling) and warm
+(the persistent cache serving the compile). Wall time is split into prepare, compile,
+solve and write from the sweep's own timing attributes; runs/s end to end is N over the
+whole command's wall time minus the interpreter's import.
+
+The kernel's runs/s is the same members' solve alone, in this process, after warm-up
+(median of 3, `block_until_ready`), and the serial scipy LSODA rate is measured here too,
+at the accuracy-matched tolerances of RESULTS.md (both within 1e-5 m of a tight
+reference: Rodas4P2 rtol 1e-4, LSODA rtol 1e-4), on a few members.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+
+def grid(n: int) -> dict[str, list[float]]:
+    """An n-member grid: radius x speed, close to square."""
+    a = int(np.sqrt(n))
+    while n % a:
+        a -= 1
+    return {
+        "plan.radius": [float(x) for x in np.geomspace(30.0, 300.0, n // a)],
+        "plan.speed": [float(x) for x in np.linspace(0.002, 0.01, a)],
+    }
+
+
+def sweep_file(path: pathlib.Path, n: int, rtol: float | None) -> None:
+    lines = ["[control]", "[plan]"]
+    if rtol is not None:
+        lines += ["[solver]", f"rtol = {rtol}", f"atol = {rtol * 1e-3}"]
+    lines += ["[sweep]", 'mode = "grid"', "num_save = 201"]
+    lines += [f'"{k}" = {json.dumps(v)}' for k, v in grid(n).items()]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def run_cli(sweep: pathlib.Path, out: pathlib.Path, cache: pathlib.Path) -> dict:
+    env = {**os.environ, "MOLE_JAX_CACHE_DIR": str(cache)}
+    start = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "mole_jax", "sweep", str(sweep), "--out", str(out), "--force",
+         "--quiet"], env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-2000:])
+    timing = _timing(out)
+    return {"wall_s": wall, **timing}
+
+
+def _timing(out: pathlib.Path) -> dict:
+    import xarray as xr
+
+    store = out / "sweep.zarr"
+    ds = xr.open_zarr(store) if store.exists() else xr.open_dataset(out / "sweep.nc")
+    return {k: v for k, v in json.loads(ds.attrs["timing"]).items()}
+
+
+def import_time() -> float:
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import mole_jax"], check=True)
+    return time.perf_counter() - start
+
+
+def kernel_rate(n: int, rtol: float | None) -> float:
+    """Members' solve alone (prepared, compiled), runs/s: median of 3."""
+    import mole_jax
+    from mole_jax._sweep._batch import ChunkRunner
+
+    base = {"control": {}, "plan": {}}
+    if rtol is not None:
+        base["solver"] = {"rtol": rtol, "atol": rtol * 1e-3}
+    sw = mole_jax.prepare_sweep(base, grid(n), num_save=201)
+    runner = ChunkRunner(sw)
+    runner.compile(mole_jax.QuietProgressMeter())
+    chunks = sw.chunks()
+    runner(chunks[0])
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        for c in chunks:
+            runner(c)  # fetches results to the host: a kernel includes its outputs
+        times.append(time.perf_counter() - start)
+    return n / statistics.median(times)
+
+
+def scipy_rate(k: int = 6) -> float:
+    import scipy_reference as sr
+
+    radii = np.geomspace(30.0, 300.0, k)
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        for r in radii:
+            # t_eval None: 121 saves over the plan (the saving costs LSODA nothing).
+            sr.solve_ivp(sr.Params(radius=float(r)), None, method="LSODA", rtol=1e-4, atol=1e-7)
+        times.append(time.perf_counter() - start)
+    return k / statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="16,1024,10000")
+    ap.add_argument("--out", type=pathlib.Path, default=HERE / "results" / "sweep_e2e.json")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    result = {"import_s": import_time(), "rows": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = pathlib.Path(tmp)
+        for rtol in (None, 1e-4):
+            cache = tmp / f"cache-{rtol}"
+            for n in sizes:
+                f = tmp / f"sweep-{n}-{rtol}.toml"
+                sweep_file(f, n, rtol)
+                cold = run_cli(f, tmp / f"out-{n}-{rtol}", cache)
+                warm = run_cli(f, tmp / f"out-{n}-{rtol}", cache)
+                kernel = kernel_rate(n, rtol)
+                e2e = n / (warm["wall_s"] - result["import_s"])
+                row = {"members": n, "rtol": rtol or 1e-6, "cold": cold, "warm": warm,
+                       "kernel_runs_per_s": kernel, "e2e_runs_per_s_warm": e2e,
+                       "e2e_over_kernel": e2e / kernel}  # fmt: skip
+                result["rows"].append(row)
+                print(json.dumps(row), flush=True)
+    result["scipy_lsoda_runs_per_s"] = scipy_rate()
+    for row in result["rows"]:
+        row["e2e_over_scipy"] = row["e2e_runs_per_s_warm"] / result["scipy_lsoda_runs_per_s"]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

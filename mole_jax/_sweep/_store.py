@@ -1,0 +1,477 @@
+"""Streaming a sweep into a zarr store as it runs: bounded memory, resumable.
+
+`open_store` writes the store's **template** first: every variable of the sweep's dataset
+(`mole_jax._sweep._dataset`), allocated with its shape, chunks, dtype and attributes but
+no data, plus the dataset's attributes and a hash of the sweep. Members are stored flat
+along one ``member`` dimension in the order they run (``Sweep.chunks``): chunk ``i`` of
+``chunk_size`` members fills rows ``[i * chunk_size, i * chunk_size + len(chunk))``, and
+the zarr chunks along ``member`` are ``chunk_size`` long, so each sweep chunk writes whole
+zarr chunks of its own (no two writers ever share one, in one process or on Dask). The
+int64 variable ``member`` says which member each row holds (-1: a row no chunk fills).
+
+`SweepStore.write_chunk` writes a finished chunk's trajectories and per-member summaries
+into its rows, then sets its flag in the bool array ``chunk_done`` (one zarr chunk per
+flag). zarr writes each chunk file whole (a temporary file renamed over it), and the flag
+is written after the data, so a process killed mid-chunk leaves that chunk unflagged and
+`done_chunks` (hence ``--resume``) runs it again: no chunk is recorded half written.
+
+`SweepStore.finish` returns the `xarray.Dataset` the in-memory sweep gives (one
+dimension per swept key for a grid; variables, units and attributes alike), its member
+variables read lazily from the store (rows put back in member order, and reshaped to the
+grid), so opening a store of a million members reads nothing until asked.
+"""
+
+import asyncio
+import dataclasses
+import hashlib
+import json
+import math
+import pathlib
+import time
+
+import numpy as np
+
+from ._dataset import (
+    COLUMNS,
+    SUMMARY_UNITS,
+    TEXT_VARIABLES,
+    chunk_summaries,
+    coordinate,
+    csv_cell,
+    key_attrs,
+    lockstep_efficiency,
+    member_layout,
+    result_attrs,
+    summary_rows,
+    sweep_attrs,
+    variable_attrs,
+)
+from ._spec import SweepError, SweepSpec
+
+#: The store's file name in a sweep's output folder.
+STORE_NAME = "sweep.zarr"
+#: Attribute of the store's group holding what `open_store` checks on resume.
+_INFO = "mole_jax_store"
+_FORMAT = 1
+
+
+class StoreError(SweepError):
+    """A store that cannot be used as asked (none to resume, another sweep's)."""
+
+
+def spec_to_json(spec: SweepSpec) -> str:
+    """The whole specification (base configuration, axes, options) as JSON. The axes are
+    a list of ``[key, values]`` pairs: their order is the grid's (its dimensions, and which
+    member is which), which ``sort_keys`` would lose."""
+    return json.dumps(
+        {
+            "base": spec.base,
+            "axes": [[k, v] for k, v in spec.axes.items()],
+            "mode": spec.mode,
+            "num_save": spec.num_save,
+            "chunk_size": spec.chunk_size,
+        },
+        sort_keys=True,
+    )
+
+
+def spec_from_json(text: str) -> SweepSpec:
+    """The `SweepSpec` of `spec_to_json` (extra keys ignored)."""
+    raw = json.loads(text)
+    raw["axes"] = dict(raw["axes"])
+    names = {f.name for f in dataclasses.fields(SweepSpec)}
+    return SweepSpec(**{k: v for k, v in raw.items() if k in names})
+
+
+def sweep_hash(sw) -> str:
+    """A hash of what decides a sweep's results and layout: the spec, the resolved base
+    configuration, ``num_save`` and ``chunk_size`` (not the devices: a store may be
+    resumed on another machine)."""
+    text = json.dumps(
+        [spec_to_json(sw.spec), sw.resolved_base, sw.num_save, sw.chunk_size],
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _rows(sw) -> np.ndarray:
+    """``rows[r]``: the member stored in row ``r`` (-1 for none), chunk by chunk."""
+    chunks = sw.chunks()
+    c = sw.chunk_size
+    length = max(i * c + len(index) for i, index in enumerate(chunks))
+    rows = np.full(length, -1, dtype=np.int64)
+    for i, index in enumerate(chunks):
+        rows[i * c : i * c + len(index)] = index
+    return rows
+
+
+class SweepStore:
+    """A sweep's zarr store, open for writing chunks; make with `open_store`."""
+
+    def __init__(self, path: pathlib.Path, sweep, group, summaries_only: bool):
+        self.path = path
+        self.sweep = sweep
+        self.summaries_only = summaries_only
+        self._group = group
+        self._rows = np.asarray(group["member"][:], dtype=np.int64)
+        self._arrays: dict = {}
+        self._loop = None  # the event loop of `write_chunk`'s asynchronous writes
+
+    @property
+    def rows(self) -> np.ndarray:
+        """``rows[r]``: the member stored in row ``r`` of every variable (-1: none)."""
+        return self._rows.copy()
+
+    def _array(self, name: str):
+        if name not in self._arrays:
+            self._arrays[name] = self._group[name]
+        return self._arrays[name]
+
+    @property
+    def variables(self) -> tuple[str, ...]:
+        """The member variables the store holds, in the dataset's order."""
+        per_member = (*SUMMARY_UNITS, *TEXT_VARIABLES)
+        return per_member if self.summaries_only else (*COLUMNS, *per_member)
+
+    def done_chunks(self) -> set[int]:
+        """The chunks whose results are in the store (flagged after their data)."""
+        flags = self._array("chunk_done")
+        try:
+            return {int(i) for i in np.flatnonzero(flags[:])}
+        except Exception:  # noqa: BLE001  (a flag file cut short: read them one by one)
+            done = set()
+            for i in range(flags.shape[0]):
+                try:
+                    if bool(flags[i]):
+                        done.add(i)
+                except Exception:  # noqa: BLE001  (an unreadable flag: not done)
+                    pass
+            return done
+
+    def write_chunk(self, chunk_index: int, index: np.ndarray, result) -> None:
+        """Write chunk ``chunk_index`` (members ``index``, its `ChunkResult` ``result``)
+        into its rows, then flag it done."""
+        c = self.sweep.chunk_size
+        a = chunk_index * c
+        b = a + len(index)
+        if not np.array_equal(self._rows[a:b], index):
+            raise StoreError(
+                f"{self.path}: chunk {chunk_index} holds other members than the sweep's "
+                f"chunk {chunk_index} (members {index[:3].tolist()}...)"
+            )
+        values = {} if self.summaries_only else dict(result.columns)
+        values.update(chunk_summaries(self.sweep, index, result))
+        rows = slice(a, b)
+
+        async def put():
+            writes = (self._array(k).async_array.setitem(rows, v) for k, v in values.items())
+            await asyncio.gather(*writes)
+
+        # All of the chunk's variables at once: about half the time of one after another
+        # (each write mostly waits on the file system).
+        if self._loop is None:
+            self._loop = asyncio.new_event_loop()
+        self._loop.run_until_complete(put())
+        self._array("chunk_done")[chunk_index] = True
+
+    def _member_order(self) -> np.ndarray:
+        """``order[m]``: the row member ``m`` is stored in."""
+        order = np.full(self.sweep.size, -1, dtype=np.int64)
+        stored = self._rows >= 0
+        order[self._rows[stored]] = np.flatnonzero(stored)
+        return order
+
+    def read(self, name: str, members: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """The values of per-member variable ``name`` for ``members``, in member order."""
+        rows = self._member_order()[members]
+        return _read_rows(self._array(name), rows)
+
+    def finish(self, timing: dict, memory: dict):
+        """Record the run's timing and memory in the store and return its dataset."""
+        import xarray as xr
+
+        sw = self.sweep
+        missing = sw.num_chunks - len(self.done_chunks())
+        if missing:
+            raise StoreError(f"{self.path}: {missing} chunk(s) of {sw.num_chunks} not yet written")
+        if self._loop is not None:
+            self._loop.close()
+            self._loop = None
+        memory = {"bytes_per_member": sw.bytes_per_member, **memory}
+        status = self.read("status")
+        warnings = self.read("warnings")
+        attrs = sweep_attrs(sw)
+        lockstep = lockstep_efficiency(self.read("num_steps"), sw.chunks(), sw.chunk_size)
+        attrs.update(result_attrs(status, warnings, memory, timing, lockstep))
+        self._group.attrs.update(attrs)
+        dims, shape, coords = member_layout(sw)
+        if self.summaries_only:
+            del coords["progress"]
+        order = self._member_order()
+        data = {}
+        for name in self.variables:
+            arr = self._array(name)
+            lazy = _MemberArray(arr, order, shape, text=name in TEXT_VARIABLES)
+            var_dims = [*dims, "progress"] if len(arr.shape) == 2 else dims
+            data[name] = xr.Variable(var_dims, _lazy(lazy), variable_attrs(name))
+        return xr.Dataset(data, coords=coords, attrs=attrs)
+
+    def write_summary_csv(self, path: pathlib.Path, block: int = 4096) -> None:
+        """``summary.csv`` from the store's per-member variables, ``block`` members at a
+        time (the rows of `mole_jax._sweep.write_summary_csv`)."""
+        import csv
+
+        sw = self.sweep
+        keys = list(sw.spec.axes)
+        columns = sw.spec.columns()
+        # The per-member arrays are read whole (a few numbers per member); the rows, as
+        # Python lists, a block at a time.
+        per_member = {name: self.read(name) for name in (*SUMMARY_UNITS, "status")}
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            first = True
+            for a in range(0, sw.size, block):
+                b = min(a + block, sw.size)
+                values = {k: coordinate(columns[k][a:b]) for k in keys}
+                per = {name: v[a:b] for name, v in per_member.items()}
+                header, rows = summary_rows(keys, values, per, start=a)
+                if first:
+                    w.writerow(header)
+                    first = False
+                w.writerows([csv_cell(v) for v in row] for row in rows)
+
+
+def _read_rows(arr, rows: np.ndarray, rest: tuple = ()) -> np.ndarray:
+    """``arr[rows, *rest]`` for any 1-D int ``rows`` (one contiguous read where they are
+    a range, as for chunks in member order)."""
+    rows = np.asarray(rows, dtype=np.int64)
+    if rows.size == 0:
+        out = np.asarray(arr[(slice(0, 0), *rest)])
+    elif rows.size == rows[-1] - rows[0] + 1 and np.all(np.diff(rows) == 1):
+        out = np.asarray(arr[(slice(int(rows[0]), int(rows[-1]) + 1), *rest)])
+    else:
+        lo, hi = int(rows.min()), int(rows.max()) + 1
+        if rows.size * 4 >= hi - lo:  # most of a span (members of cost-ordered chunks)
+            out = np.asarray(arr[(slice(lo, hi), *rest)])[rows - lo]
+        else:
+            uniq, inverse = np.unique(rows, return_inverse=True)
+            out = np.asarray(arr.oindex[(uniq, *rest)])[inverse]
+    return out.astype(object) if out.dtype.kind in "TUO" else out
+
+
+class _MemberArray:
+    """A store variable seen in member order and shape: ``(*member_shape, *rest)``."""
+
+    def __init__(self, arr, order: np.ndarray, member_shape: tuple[int, ...], *, text: bool):
+        self.arr = arr
+        self.order = order
+        self.member_shape = tuple(member_shape)
+        self.shape = (*self.member_shape, *arr.shape[1:])
+        self.dtype = np.dtype(object) if text else np.dtype(arr.dtype)
+
+    def raw(self, key: tuple) -> np.ndarray:
+        nm = len(self.member_shape)
+        picks, squeeze = [], []
+        for k, n in zip(key[:nm], self.member_shape, strict=True):
+            if isinstance(k, int | np.integer):
+                picks.append(np.asarray([k]))
+                squeeze.append(0)
+            else:
+                picks.append(np.arange(n)[k])
+                squeeze.append(slice(None))
+        members = np.ravel_multi_index(np.ix_(*picks), self.member_shape)
+        out = _read_rows(self.arr, self.order[members.ravel()], tuple(key[nm:]))
+        out = out.reshape(*members.shape, *out.shape[1:])
+        return out[tuple(squeeze)]
+
+
+def _lazy(member_array: _MemberArray):
+    """``member_array`` as lazily indexed data of an `xarray.Variable` (read on access)."""
+    from xarray.backends import BackendArray
+    from xarray.core import indexing
+
+    class Backed(BackendArray):
+        def __init__(self, m):
+            self.m = m
+            self.shape = m.shape
+            self.dtype = m.dtype
+
+        def __getitem__(self, key):
+            return indexing.explicit_indexing_adapter(
+                key, self.shape, indexing.IndexingSupport.OUTER, self.m.raw
+            )
+
+    return indexing.LazilyIndexedArray(Backed(member_array))
+
+
+def _create(path: pathlib.Path, sw, summaries_only: bool):
+    """Write the template of ``sw``'s store at ``path`` (replacing any there)."""
+    import zarr
+
+    group = zarr.open_group(path, mode="w", zarr_format=3)
+    rows = _rows(sw)
+    c, n = sw.chunk_size, sw.num_save
+    keys = list(sw.spec.axes)
+    coordinates = " ".join(["member", *keys])
+
+    def array(name, shape, dtype, fill, dims, attrs, compressors="auto"):
+        chunks = (min(c, shape[0]), *shape[1:]) if shape else ()
+        return group.create_array(
+            name,
+            shape=shape,
+            chunks=chunks,
+            dtype=dtype,
+            fill_value=fill,
+            dimension_names=dims,
+            attributes=attrs,
+            compressors=compressors,
+        )
+
+    array("member", rows.shape, "int64", -1, ["member"], {"long_name": "member index"})[:] = rows
+    columns = sw.spec.columns()
+    for k in keys:
+        v = coordinate(columns[k])
+        text = v.dtype == object
+        stored = np.where(rows >= 0, rows, 0)
+        values = v[stored]
+        values[rows < 0] = "" if text else np.nan
+        a = array(k, rows.shape, str if text else "float64", "" if text else np.nan, ["member"], {})
+        a.attrs.update(key_attrs(k))
+        a[:] = values
+    progress = member_layout(sw)[2]["progress"]
+    array("progress", (n,), "float64", np.nan, ["progress"], progress[2])[:] = progress[1]
+    for name in () if summaries_only else COLUMNS:
+        attrs = {**variable_attrs(name), "coordinates": coordinates}
+        # Uncompressed: zstd halves the write speed and saves ~5 % on float64 states; an
+        # all-NaN chunk (a column undefined for open-loop runs) is not written at all.
+        array(name, (len(rows), n), "float64", np.nan, ["member", "progress"], attrs, None)
+    for name in SUMMARY_UNITS:
+        dtype, fill = ("int64", 0) if name == "num_steps" else ("float64", np.nan)
+        array(name, rows.shape, dtype, fill, ["member"], {**variable_attrs(name)})
+    for name in TEXT_VARIABLES:
+        array(name, rows.shape, str, "", ["member"], {**variable_attrs(name)})
+    group.create_array(
+        "chunk_done",
+        shape=(sw.num_chunks,),
+        chunks=(1,),
+        dtype="bool",
+        fill_value=False,
+        dimension_names=["chunk"],
+        attributes={"long_name": "chunk i's rows are written (set after its data)"},
+    )
+    info = {
+        "format": _FORMAT,
+        "hash": sweep_hash(sw),
+        "summaries_only": summaries_only,
+        "num_chunks": sw.num_chunks,
+        "chunk_size": c,
+        "spec": spec_to_json(sw.spec),
+    }
+    group.attrs.update({**sweep_attrs(sw), _INFO: json.dumps(info)})
+    return group
+
+
+def _attach(path: pathlib.Path, sw, summaries_only: bool | None):
+    """Open the existing store at ``path`` for ``sw``; raise `StoreError` if it is not
+    this sweep's. ``summaries_only`` None: as the store was made."""
+    import zarr
+
+    if not (path / "zarr.json").is_file():
+        raise StoreError(
+            f"--resume: {path.parent} has no sweep store ({path.name}) to resume; run "
+            "without --resume to start the sweep"
+        )
+    group = zarr.open_group(path, mode="r+")
+    try:
+        info = json.loads(group.attrs[_INFO])
+    except (KeyError, TypeError, ValueError):
+        raise StoreError(f"--resume: {path} is not a mole_jax sweep store") from None
+    if info.get("hash") != sweep_hash(sw):
+        raise StoreError(
+            f"--resume: {path} holds another sweep (the sweep file or its base "
+            "configuration differ from the run that made it); run without --resume "
+            "(with --force) to start again, or give the original sweep file"
+        )
+    if summaries_only is not None and bool(info.get("summaries_only")) != summaries_only:
+        made = "with" if info.get("summaries_only") else "without"
+        raise StoreError(
+            f"--resume: {path} was made {made} --summaries-only; resume it the same way"
+        )
+    store = SweepStore(path, sw, group, bool(info.get("summaries_only")))
+    if not np.array_equal(store._rows, _rows(sw)):
+        raise StoreError(
+            f"--resume: {path} orders its members into chunks differently (made by "
+            "another mole_jax version?); run without --resume (with --force) to start again"
+        )
+    return store
+
+
+def open_store(
+    path: str | pathlib.Path, sweep, *, resume: bool, summaries_only: bool | None = False
+) -> SweepStore:
+    """The zarr store of ``sweep`` at ``path`` (a ``.zarr`` folder).
+
+    ``resume``: open the store an earlier run of this sweep made (`StoreError` if there is
+    none, or it was made by another sweep: the hash of spec and resolved base differ);
+    otherwise write a new template, replacing any store at ``path``. ``summaries_only``:
+    per-member variables only, no trajectories (None, resuming: as the store was made).
+    """
+    path = pathlib.Path(path)
+    if resume:
+        return _attach(path, sweep, summaries_only)
+    summaries_only = bool(summaries_only)
+    return SweepStore(path, sweep, _create(path, sweep, summaries_only), summaries_only)
+
+
+#: ChunkRunners of this worker process, by sweep: compiled once per process.
+_RUNNERS: dict = {}
+
+
+def run_chunk_task(spec_json: str, options: dict, chunk_index: int, store_path: str) -> dict:
+    """Run chunk ``chunk_index`` of the sweep ``spec_json`` (`spec_to_json`) and write it
+    into the store at ``store_path``: the task a Dask worker runs. ``options`` go to
+    `prepare` (``num_save``, ``chunk_size``: the store's). Returns ``num_steps`` (the
+    chunk's member steps), ``members`` and ``seconds``."""
+    from .._progress import QuietProgressMeter
+    from ._batch import ChunkRunner
+    from ._sweep import prepare
+
+    start = time.perf_counter()
+    key = (spec_json, json.dumps(options, sort_keys=True), str(store_path))
+    if key not in _RUNNERS:
+        import jax
+
+        spec = spec_from_json(spec_json)
+        # As many of this process's devices as divide the client's chunk size (`prepare`
+        # rounds it up to a multiple of the devices), and the client's spec (``options``
+        # only fill in its defaults): so the chunks and the store's hash are the client's.
+        devices = jax.devices()
+        if options.get("chunk_size"):
+            c = options["chunk_size"]
+            devices = devices[: max(d for d in range(1, len(devices) + 1) if c % d == 0)]
+        sw = dataclasses.replace(prepare(spec, devices=devices, **options), spec=spec)
+        runner = ChunkRunner(sw)
+        runner.compile(QuietProgressMeter())
+        store = _attach(pathlib.Path(store_path), sw, None)
+        _RUNNERS[key] = (sw, runner, store)
+    sw, runner, store = _RUNNERS[key]
+    index = sw.chunks()[chunk_index]
+    if chunk_index in store.done_chunks():  # a retried task whose first try finished
+        return {"num_steps": 0, "members": 0, "seconds": time.perf_counter() - start}
+    r = runner(index)
+    store.write_chunk(chunk_index, index, r)
+    return {
+        "num_steps": int(np.sum(r.num_steps)),
+        "members": len(index),
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def dataset_bytes(sw, summaries_only: bool) -> int:
+    """About how many bytes the sweep's dataset holds in memory (for choosing to write
+    ``sweep.nc`` or to load the dataset)."""
+    per_member = (len(SUMMARY_UNITS) + 2) * 8 + 64
+    if not summaries_only:
+        per_member += sw.num_save * len(COLUMNS) * 8
+    return int(math.ceil(sw.size * per_member))

@@ -1,0 +1,138 @@
+"""The persistent compilation cache: a second process loads the solve instead of compiling
+it, ``MOLE_JAX_CACHE_DIR=0`` writes nothing, a user's own JAX cache and ``EQX_ON_ERROR``
+are respected, and the default solve has no host callback (which would make it
+uncacheable).
+
+Each test runs real subprocesses (the cache is set up when mole_jax is imported); cache
+hits are read from JAX's compiler log, not from timings. One tiny open-loop run: ~3 s of
+import and compile per process.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from mole_jax import _cache
+
+# Prints what the test checks as one JSON line: the cache directory in use, the
+# persistent-cache hits JAX logged, the solve's host callbacks and EQX_ON_ERROR.
+SCRIPT = r"""
+import json, logging, os, re, sys
+
+hits = []
+
+
+class Hits(logging.Handler):
+    def emit(self, record):
+        text = record.getMessage()
+        if text.startswith("Persistent compilation cache hit for"):
+            hits.append(text.split("'")[1])
+
+
+log = logging.getLogger("jax._src.compiler")
+log.setLevel(logging.DEBUG)
+log.addHandler(Hits())
+
+import jax
+import numpy as np
+
+import mole_jax as mj
+from mole_jax import _simulate
+
+run = mj.load_run({"drive": {"thrust": 1.0, "duration": 1.0}, "solver": {"rtol": 1e-4}})
+ts = np.linspace(0.0, run.duration, 5)
+callbacks = None
+if "--lower" in sys.argv:
+    s, dtype = run.solver, ts.dtype
+    lowered = _simulate._solve_jit.lower(
+        run.model, ts, np.asarray(s.rtol, dtype), np.asarray(s.atol, dtype),
+        solver=s.solver, adjoint=s.adjoint, max_steps=s.max_steps,
+    )
+    callbacks = len(re.findall(r"custom_call @\w*callback", lowered.as_text()))
+if "--simulate" in sys.argv:
+    assert mj.simulate(run.model, ts, run.solver).message() == "ok"
+print(json.dumps({
+    "dir": jax.config.jax_compilation_cache_dir,
+    "hits": hits,
+    "callbacks": callbacks,
+    "eqx_on_error": os.environ.get("EQX_ON_ERROR"),
+}))
+"""
+
+
+def _run(tmp_path, *args, **env):
+    drop = ("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE", "EQX_ON_ERROR", "MOLE_JAX_CACHE")
+    full = {k: v for k, v in os.environ.items() if not k.startswith(drop)}
+    full.update(env)
+    # XDG_CACHE_HOME inside tmp_path: a failure here never writes to the user's cache.
+    full.setdefault("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT, *args],
+        env=full,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _entries(path: pathlib.Path) -> set[str]:
+    return {p.name for p in path.iterdir() if p.name.endswith("-cache")} if path.exists() else set()
+
+
+def test_second_process_loads_the_solve_from_the_cache(tmp_path):
+    cache = tmp_path / "cache"
+    first = _run(tmp_path, "--lower", "--simulate", MOLE_JAX_CACHE_DIR=str(cache))
+    assert first["dir"] == str(cache)
+    assert first["eqx_on_error"] == "nan"
+    # The default solve calls nothing on the host: JAX would refuse to cache it.
+    assert first["callbacks"] == 0
+    assert "jit__solve" not in first["hits"]
+    written = _entries(cache)
+    assert any(name.startswith("jit__solve-") for name in written), written
+    second = _run(tmp_path, "--simulate", MOLE_JAX_CACHE_DIR=str(cache))
+    assert "jit__solve" in second["hits"]
+    assert _entries(cache) == written  # served, not compiled and written again
+    assert not (tmp_path / "xdg").exists()
+
+
+def test_opt_out_and_user_settings_are_respected(tmp_path):
+    """``MOLE_JAX_CACHE_DIR=0`` writes nothing (not even the default directory); a user's
+    ``EQX_ON_ERROR`` is kept (with ``raise`` the solve has equinox's host callbacks, so
+    it is correct but uncacheable); a cache the user set for JAX is left as it is."""
+    off = _run(tmp_path, "--lower", "--simulate", MOLE_JAX_CACHE_DIR="0", EQX_ON_ERROR="raise")
+    assert off["dir"] is None and off["hits"] == []
+    assert off["eqx_on_error"] == "raise" and off["callbacks"] > 0
+    assert not (tmp_path / "xdg").exists()
+    mine = tmp_path / "mine"
+    user = _run(tmp_path, JAX_COMPILATION_CACHE_DIR=str(mine), MOLE_JAX_CACHE_DIR="0")
+    assert user["dir"] == str(mine)
+    assert not (tmp_path / "xdg").exists()
+
+
+@pytest.mark.parametrize(
+    "env, expected",
+    [
+        ({}, "HOME/.cache/mole_jax/jax"),
+        ({"XDG_CACHE_HOME": "/xdg"}, "/xdg/mole_jax/jax"),
+        ({"MOLE_JAX_CACHE_DIR": "/somewhere"}, "/somewhere"),
+        ({"MOLE_JAX_CACHE_DIR": ""}, "HOME/.cache/mole_jax/jax"),
+        ({"MOLE_JAX_CACHE_DIR": "0"}, None),
+        ({"MOLE_JAX_CACHE_DIR": "off", "XDG_CACHE_HOME": "/xdg"}, None),
+    ],
+)
+def test_default_cache_dir(monkeypatch, tmp_path, env, expected):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    for key in ("MOLE_JAX_CACHE_DIR", "XDG_CACHE_HOME"):
+        monkeypatch.delenv(key, raising=False)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    got = _cache.default_cache_dir()
+    want = None if expected is None else pathlib.Path(expected.replace("HOME", str(tmp_path)))
+    assert got == want

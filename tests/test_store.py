@@ -1,0 +1,217 @@
+"""The zarr store of a sweep: streamed results equal the in-memory dataset, a sweep killed
+mid-run (SIGKILL, a real subprocess) resumes to the uninterrupted result, unmarked chunks
+are redone, another sweep's store is refused, summaries-only keeps the summaries.
+
+Every sweep here has one structure (open loop, ``NUM_SAVE`` saved states, chunks of
+``CHUNK``), so this process compiles one chunk function for all of them.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+import xarray as xr
+
+import mole_jax
+from mole_jax import _sweep
+from mole_jax.cli import main
+
+NUM_SAVE = 7
+CHUNK = 2
+BASE = {"drive": {"thrust": 5.0, "duration": 1.0}, "solver": {"rtol": 1e-4}}
+GRID = {"drive.thrust": [3.0, 4.0, 5.0], "drive.duration": [0.5, 1.0, 2.0]}
+ZIP = {"drive.thrust": [3.0, 4.0, 6.0], "drive.duration": [2.0, 0.5, 1.0]}
+#: Attributes that differ from run to run.
+_RUN_ATTRS = ("timing", "memory")
+
+
+def _sweep_of(axes, mode="grid", **kw):
+    return mole_jax.sweep(BASE, axes, mode=mode, num_save=NUM_SAVE, chunk_size=CHUNK, **kw)
+
+
+def _same(a: xr.Dataset, b: xr.Dataset, *, tol: float = 0.0) -> None:
+    """Same variables, dimensions, coordinates, attributes and values (to ``tol``)."""
+    a, b = a.load(), b.load()
+    assert sorted(a.variables) == sorted(b.variables)
+    assert dict(a.sizes) == dict(b.sizes)
+    for k in a.attrs.keys() | b.attrs.keys():
+        if k not in _RUN_ATTRS:
+            assert a.attrs.get(k) == b.attrs.get(k), k
+    for name in a.variables:
+        va, vb = a[name], b[name]
+        assert va.dims == vb.dims and va.attrs == vb.attrs, name
+        if va.dtype.kind in "fc":
+            np.testing.assert_allclose(va.values, vb.values, rtol=tol, atol=tol, err_msg=name)
+        else:  # text: object arrays, or fixed-width ones from a netCDF file
+            assert va.dtype == vb.dtype or {va.dtype.kind, vb.dtype.kind} == {"O", "U"}, name
+            np.testing.assert_array_equal(va.values, vb.values, err_msg=name)
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return _sweep_of(GRID)
+
+
+def test_streamed_grid_equals_in_memory(grid, tmp_path):
+    streamed = _sweep_of(GRID, store=tmp_path / "sweep.zarr")
+    assert streamed["x"].dims == ("drive.thrust", "drive.duration", "progress")
+    # Lazy: a selection reads only its members' rows, in member order.
+    one = streamed["x"].isel({"drive.thrust": 2, "drive.duration": slice(None, None, -1)})
+    np.testing.assert_array_equal(
+        one.values, grid["x"].isel({"drive.thrust": 2, "drive.duration": slice(None, None, -1)})
+    )
+    _same(streamed, grid)
+    assert list(streamed.variables) == list(grid.variables)
+    assert streamed.attrs["lockstep_efficiency"] == grid.attrs["lockstep_efficiency"]
+
+
+def test_streamed_zip_and_summary_csv_equal_in_memory(tmp_path):
+    mem = _sweep_of(ZIP, mode="zip")
+    sw = _sweep.prepare(BASE, ZIP, mode="zip", num_save=NUM_SAVE, chunk_size=CHUNK)
+    streamed = sw.run(store=tmp_path / "sweep.zarr")
+    assert streamed["x"].dims == ("member", "progress")
+    _same(streamed, mem)
+    _sweep.write_summary_csv(mem, tmp_path / "mem.csv")
+    store = _sweep.open_store(tmp_path / "sweep.zarr", sw, resume=True)
+    store.write_summary_csv(tmp_path / "store.csv", block=2)
+    assert (tmp_path / "store.csv").read_text() == (tmp_path / "mem.csv").read_text()
+
+
+def test_chunk_metrics_equal_member_metrics():
+    rng = np.random.default_rng(0)
+    cols = {c: rng.normal(size=(5, 9)) for c in _sweep.COLUMNS}
+    cols["tracking_error"][0] = np.nan  # an open-loop member
+    cols["Rc_over_R"][0] = np.nan
+    cols["F_over_P"][1, 3] = np.inf
+    cols["F"][2] = np.nan
+    block = _sweep.chunk_metrics(cols)
+    for i in range(5):
+        one = _sweep.member_metrics({c: v[i] for c, v in cols.items()})
+        for k, v in one.items():
+            np.testing.assert_array_equal(block[k][i], v, err_msg=k)
+
+
+def test_summaries_only(grid, tmp_path):
+    mem = _sweep_of(GRID, summaries_only=True)
+    streamed = _sweep_of(GRID, summaries_only=True, store=tmp_path / "sweep.zarr")
+    for ds in (mem, streamed):
+        assert not set(_sweep.COLUMNS) & set(ds.variables)
+        assert "progress" not in ds["final_x"].dims
+        _same(ds, grid[[v for v in ds.data_vars]])
+    assert not (tmp_path / "sweep.zarr" / "x").exists()
+
+
+def test_unmarked_chunk_is_redone(grid, tmp_path):
+    path = tmp_path / "sweep.zarr"
+    sw = _sweep.prepare(BASE, GRID, num_save=NUM_SAVE, chunk_size=CHUNK)
+    sw.run(store=path)
+    # A chunk killed mid-write: garbage in its rows, its done flag never set.
+    import zarr
+
+    g = zarr.open_group(path, mode="r+")
+    g["x"][2:4] = 1e300
+    g["status"][2:4] = "garbage"
+    g["chunk_done"][1] = False
+    store = _sweep.open_store(path, sw, resume=True)
+    assert store.done_chunks() == set(range(sw.num_chunks)) - {1}
+    meter = _Steps()
+    resumed = sw.run(meter, store=path, resume=True)
+    assert meter.steps == [sw.num_chunks]  # only chunk 1 ran
+    assert json.loads(resumed.attrs["timing"])["resumed_chunks"] == sw.num_chunks - 1
+    _same(resumed, grid)
+
+
+class _Steps(mole_jax.AbstractProgressMeter):
+    def __init__(self):
+        self.steps = []
+
+    def init(self, label, total=None, unit=""):
+        pass
+
+    def step(self, done, info=""):
+        self.steps.append(done)
+
+    def close(self, info=""):
+        pass
+
+    def message(self, text):
+        pass
+
+
+def _file(tmp_path, axes: dict, name="sweep.toml") -> str:
+    lines = [f'"{k}" = {json.dumps(v)}' for k, v in axes.items()]
+    text = (
+        textwrap.dedent(f"""\
+        [drive]
+        thrust = 5.0
+        duration = 1.0
+        [solver]
+        rtol = 1e-4
+        [sweep]
+        num_save = {NUM_SAVE}
+        chunk_size = {CHUNK}
+        """)
+        + "\n".join(lines)
+        + "\n"
+    )
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+def test_resume_refuses_another_sweep_and_a_missing_store(tmp_path, capsys):
+    out = tmp_path / "out"
+    sw = _sweep.prepare(_sweep.load_sweep(_file(tmp_path, GRID)))
+    sw.run(store=out / _sweep.STORE_NAME)
+    other = _file(tmp_path, {**GRID, "drive.thrust": [3.0, 4.5, 5.0]}, name="other.toml")
+    assert main(["sweep", other, "--out", str(out), "--resume", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "holds another sweep" in err, err
+    assert main(["sweep", other, "--out", str(tmp_path / "none"), "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no sweep store" in err, err
+    # Without --resume a folder holding a store is like any non-empty folder.
+    assert main(["sweep", other, "--out", str(out), "--quiet"]) == 2
+    assert "not empty" in capsys.readouterr().err
+
+
+def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
+    """SIGKILL a real ``mole-jax sweep`` once its first chunk is marked done, then
+    ``--resume``: the result equals an uninterrupted sweep, every member once."""
+    axes = {"drive.thrust": list(np.linspace(3.0, 6.0, 8)), "drive.duration": [0.5, 1.0, 2.0]}
+    f = _file(tmp_path, axes)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "mole_jax", "sweep", f, "--out", str(out), "--quiet"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    marker = out / _sweep.STORE_NAME / "chunk_done" / "c"
+    deadline = time.monotonic() + 120
+    while not (marker.is_dir() and any(marker.iterdir())):
+        assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
+        assert time.monotonic() < deadline, "no chunk was marked done"
+        time.sleep(0.002)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    sw = _sweep.prepare(_sweep.load_sweep(f))
+    done = _sweep.open_store(out / _sweep.STORE_NAME, sw, resume=True).done_chunks()
+    assert 1 <= len(done) < sw.num_chunks, done
+    assert not (out / "summary.csv").exists()
+
+    resumed = subprocess.run(
+        [*cmd, "--resume"], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "already in the store" in resumed.stdout
+    reference = sw.run()
+    store = _sweep.open_store(out / _sweep.STORE_NAME, sw, resume=True)
+    assert sorted(store.rows.tolist()) == list(range(sw.size))  # every member once
+    with xr.open_dataset(out / "sweep.nc") as nc:
+        _same(nc, reference, tol=1e-12)
+    _sweep.write_summary_csv(reference, tmp_path / "reference.csv")
+    assert (out / "summary.csv").read_text() == (tmp_path / "reference.csv").read_text()
