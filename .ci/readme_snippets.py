@@ -1,5 +1,6 @@
 """Run every ```python block of README.md, in order, in one namespace, from the repository
-root: the documentation cannot drift from the code. Exits non-zero naming the block."""
+root: the documentation cannot drift from the code. Exits non-zero naming the block.
+Blocks fenced ```py are examples that need what CI lacks (a cluster) and are not run."""
 
 import pathlib
 import re
