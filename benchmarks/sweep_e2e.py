@@ -69,7 +69,10 @@ def _timing(out: pathlib.Path) -> dict:
     import xarray as xr
 
     store = out / "sweep.zarr"
-    ds = xr.open_zarr(store) if store.exists() else xr.open_dataset(out / "sweep.nc")
+    if store.exists():
+        ds = xr.open_zarr(store, consolidated=True)
+    else:
+        ds = xr.open_dataset(out / "sweep.nc")
     return {k: v for k, v in json.loads(ds.attrs["timing"]).items()}
 
 

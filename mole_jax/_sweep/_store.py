@@ -205,6 +205,16 @@ class SweepStore:
         lockstep = lockstep_efficiency(self.read("num_steps"), sw.chunks(), sw.chunk_size)
         attrs.update(result_attrs(status, warnings, memory, timing, lockstep))
         self._group.attrs.update(attrs)
+        import warnings
+
+        import zarr
+
+        # One metadata document for readers (xr.open_zarr warns and is slower without it);
+        # zarr's note that consolidation is not yet in the v3 specification is not for
+        # our users.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", zarr.errors.ZarrUserWarning)
+            zarr.consolidate_metadata(self._group.store)
         dims, shape, coords = member_layout(sw)
         if self.summaries_only:
             del coords["progress"]
