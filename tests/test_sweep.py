@@ -479,3 +479,14 @@ def test_sweep_spec_from_nested_toml_keys(tmp_path):
     spec = mole_jax.load_sweep(f)
     assert spec.axes == {"plan.radius": [30.0, 100.0], "robot.a_over_b": [1.0]}
     assert pathlib.Path(f).exists()
+
+
+def test_sweep_function_takes_order_and_dask_options():
+    """`mole_jax.sweep` passes ``order``, ``workers`` and ``scheduler`` on: Dask needs a
+    store every worker can reach, and an unknown order is refused (before any solve)."""
+    with pytest.raises(mole_jax.SweepError, match="needs a store"):
+        mole_jax.sweep(FAST, {"plan.radius": [30.0, 300.0]}, workers=2)
+    with pytest.raises(mole_jax.SweepError, match="needs a store"):
+        mole_jax.sweep(FAST, {"plan.radius": [30.0, 300.0]}, scheduler="tcp://127.0.0.1:1")
+    with pytest.raises(ValueError, match="order must be one of"):
+        mole_jax.sweep(FAST, {"plan.radius": [30.0, 300.0]}, order="random")

@@ -246,6 +246,9 @@ def sweep(
     store: str | pathlib.Path | None = None,
     resume: bool = False,
     summaries_only: bool | None = None,
+    order: str = "cost",
+    workers: int | None = None,
+    scheduler: str | None = None,
 ):
     """Run a parametric sweep and return its results as an `xarray.Dataset`.
 
@@ -268,6 +271,11 @@ def sweep(
       running only the chunks not yet in it (`SweepError` if it was another sweep's).
     - `summaries_only`: per-member variables only, no trajectories (default: the spec's
       ``summaries_only``, False).
+    - `order`: ``"cost"`` (default: members of similar expected cost share a chunk) or
+      ``"given"`` (chunks in member order); results are in member order either way.
+    - `workers`, `scheduler`: run the chunks on a local Dask cluster of ``workers``
+      processes, or on the running Dask scheduler at ``scheduler`` (needs a ``store``
+      every worker can reach, and ``pip install mole_jax[distributed]``).
 
     **Returns:** an `xarray.Dataset` with dimensions ``(*swept keys, "progress")``:
     variables named as the trajectory columns (`mole_jax.TRAJECTORY_COLUMNS` and
@@ -278,13 +286,26 @@ def sweep(
     others: its ``status`` says why.
     """
     prepared = prepare(
-        base, axes, mode=mode, num_save=num_save, chunk_size=chunk_size, devices=devices
+        base,
+        axes,
+        mode=mode,
+        num_save=num_save,
+        chunk_size=chunk_size,
+        devices=devices,
+        order=order,
     )
     if progress is True:
         progress = TextProgressMeter()
     if summaries_only is None:
         summaries_only = prepared.spec.summaries_only
-    return prepared.run(progress or None, store=store, resume=resume, summaries_only=summaries_only)
+    return prepared.run(
+        progress or None,
+        store=store,
+        resume=resume,
+        summaries_only=summaries_only,
+        workers=workers,
+        scheduler=scheduler,
+    )
 
 
 class _InMemory:
