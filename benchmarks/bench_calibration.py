@@ -1,177 +1,187 @@
-"""Benchmark: wall time and peak memory of a calibration fit on the Table 2 case.
+"""Benchmark: a calibration study end to end, as a user runs it (``mole-jax calibrate``).
 
-The reference is the paper's Table 2 tracking run (Moon, 5,003 s simulated, Table 2
-gains, the paper's damping), saved at ``--times`` evenly spaced times with 0.5 % Gaussian
-noise on ``x, y, theta, P, F, M``. The fit starts 2.5x off in ``control.kp[0]``,
-``control.kd[0]``, ``damping.cx``, ``damping.ctheta``.
+The study is ``calibration/joint.toml``: 7 parameters (the damping ``C_x`` and all six PD
+gains) from 2 references (an open-loop push, positions only; the tracking log, positions
+and actuator forces). Each variant is one fresh ``mole-jax calibrate`` process, timed
+from the outside (import included):
 
-Each variant (``--checkpoints`` of ``diffrax.RecursiveCheckpointAdjoint``; ``default``
-is diffrax's own choice) runs in its own subprocess, so that its peak resident memory
-(``resource.getrusage(RUSAGE_SELF).ru_maxrss``) is its own. Per variant it measures:
+- **cold**: an empty compilation cache (``MOLE_JAX_CACHE_DIR`` pointing at a new folder);
+- **warm**: a second process on the cache the cold one left (what every later run of the
+  same study structure costs).
 
-- ``forward_s``: one jitted forward solve (median of 5, after compilation);
-- ``compile_s``: the first value-and-gradient call (trace + compile + run);
-- ``step_s``: one value-and-gradient call, the cost of an optimizer step (median of
-  ``--repeats`` after one warm-up; results are pulled to the host, so they are ready);
-- ``jacobian_compile_s``, ``jacobian_s``: the forward-mode Jacobian of the report;
-- ``fit_s``, ``fit_steps``, ``fit_evaluations``: a full L-BFGS fit (``--fit-steps``
-  budget) reusing the compiled functions; the fitted values and standard errors;
-- ``peak_rss_mb``: peak resident memory of the process (``rss_before_fit_mb``: the peak
-  before the calibration starts, after generating the data: JAX, XLA and one forward
-  compile); ``temp_mb``: XLA's temporary buffers of the compiled value-and-gradient (the
-  checkpoints and the reverse pass live there).
+Variants (``--variants``): ``default`` (the study as shipped: Levenberg-Marquardt, and
+profile likelihoods of the poorly determined parameters), ``lm`` (``profile = "none"``:
+the fit and its statistics alone), ``lbfgs`` and ``adam`` (``optimizer = ...``,
+``profile = "none"``). For each: wall time, steps, final loss, converged, and the loss
+against the best any variant found. ``--source DIR`` runs another checkout of mole_jax
+(e.g. an older commit, for before/after numbers on the same machine: ``git archive
+<commit> | tar -x -C DIR``); variants whose keys that checkout does not know are skipped.
 
-Writes ``benchmarks/results/calibration.json`` and prints a markdown table.
+Writes ``benchmarks/results/calibration.json`` (or ``--out``), prints a markdown table,
+and writes the section ``calibration`` of ``RESULTS.md`` (between its markers) from
+``results/calibration.json`` and, if present, ``results/calibration_before.json`` (the
+same benchmark run on an older checkout with ``--source DIR --out
+results/calibration_before.json``).
 
-    python benchmarks/bench_calibration.py [--checkpoints default 2048] [--times 200]
+    python benchmarks/bench_calibration.py [--variants default lm lbfgs adam] [--source DIR]
 """
 
 import argparse
 import json
+import os
 import pathlib
 import platform
-import resource
-import statistics
+import re
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 HERE = pathlib.Path(__file__).resolve().parent
-START = {"kp": [400.0, 8e3, 1e4], "kd": [250.0, 100.0, 1e4], "cx": 25.0, "ctheta": 40.0}
-TRUTH = {"control.kp[0]": 1e3, "control.kd[0]": 100.0, "damping.cx": 10.0, "damping.ctheta": 100.0}
+STUDY = HERE.parent / "calibration" / "joint.toml"
+VARIANTS = {
+    "default": "",
+    "lm": 'profile = "none"\n',
+    "lbfgs": 'optimizer = "lbfgs"\nprofile = "none"\n',
+    "adam": 'optimizer = "adam"\nprofile = "none"\n',
+    # For an older checkout (``--source``), which knows neither "lm" nor "profile": the
+    # study as shipped (its own default optimizer), and with L-BFGS.
+    "as-shipped": "",
+    "lbfgs-plain": 'optimizer = "lbfgs"\n',
+}
 
 
-def worker(checkpoints: int | None, n_times: int, repeats: int, fit_steps: int) -> dict:
-    import jax
-    import numpy as np
+def variant_study(folder: pathlib.Path, extra: str) -> pathlib.Path:
+    """The study with ``extra`` lines added to ``[fit]`` and its paths made absolute."""
+    text = STUDY.read_text()
+    base = STUDY.parent
+    text = re.sub(r'(config|data) = "([^"]+)"', lambda m: f'{m[1]} = "{base / m[2]}"', text)
+    text = text.replace("[fit]\n", "[fit]\n" + extra, 1)
+    path = folder / "study.toml"
+    path.write_text(text)
+    return path
 
-    import mole_jax as mj
-    from mole_jax._calibrate import CHANNELS
-    from mole_jax._calibrate._problem import loss_and_grad
 
-    run = mj.load_run(None)  # Table 2
-    ts = np.linspace(0.0, run.duration, n_times + 1)[1:]
-    sol = mj.simulate(run.model, ts, run.solver)
-    out = mj.outputs(run.model, sol)
-    forward = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        mj.simulate(run.model, ts, run.solver).ys.block_until_ready()
-        forward.append(time.perf_counter() - t0)
-    rng = np.random.default_rng(0)
-    data = {"t": ts}
-    for c in CHANNELS:
-        clean = np.asarray(out[c])
-        data[c] = clean + 0.005 * np.std(clean) * rng.standard_normal(ts.size)
-    start = {
-        "control": {"kp": START["kp"], "kd": START["kd"]},
-        "damping": {"cx": START["cx"], "ctheta": START["ctheta"]},
-    }
-    refs = [mj.Reference(start, data, name="table2")]
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    problem = mj.build_problem(refs, list(TRUTH), checkpoints=checkpoints)
+def run_cli(study: pathlib.Path, out: pathlib.Path, cache: pathlib.Path, source) -> dict:
+    env = dict(os.environ, MOLE_JAX_CACHE_DIR=str(cache))
+    if source:
+        env["PYTHONPATH"] = str(source)
+    cmd = [sys.executable, "-c", "import sys; from mole_jax.cli import main; sys.exit(main())",
+           "calibrate", str(study), "--out", str(out), "--quiet"]  # fmt: skip
     t0 = time.perf_counter()
-    problem.loss_and_grad(problem.u0)
-    compile_s = time.perf_counter() - t0
-    steps = []
-    for k in range(repeats + 1):
-        t0 = time.perf_counter()
-        _, grad, ok = problem.loss_and_grad(problem.u0 + 0.01 * (k + 1))
-        steps.append(time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    problem.jacobian(problem.p0)
-    jac_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    problem.jacobian(problem.p0 * 1.01)
-    jac_s = time.perf_counter() - t0
-    temp_mb = None
-    try:
-        lowered = loss_and_grad.lower(jax.numpy.asarray(problem.u0), problem.objective)
-        analysis = lowered.compile().compiled.memory_analysis()
-        temp_mb = analysis.temp_size_in_bytes / 2**20
-    except Exception:  # noqa: BLE001 (not every backend/version reports it)
-        pass
-    t0 = time.perf_counter()
-    result = mj.calibrate(refs, list(TRUTH), optimizer="lbfgs", steps=fit_steps,
-                          checkpoints=checkpoints, progress=False)  # fmt: skip
-    fit_s = time.perf_counter() - t0
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if done.returncode != 0:
+        return {"error": (done.stderr or done.stdout).strip().splitlines()[-1:], "wall_s": wall}
+    doc = json.loads((out / "fit.json").read_text())
     return {
-        "checkpoints": checkpoints if checkpoints is not None else "default",
-        "duration_s": float(run.duration),
-        "n_times": n_times,
-        "solver_steps": int(sol.num_steps),
-        "forward_s": statistics.median(forward),
-        "compile_s": compile_s,
-        "step_s": statistics.median(steps[1:]),
-        "jacobian_compile_s": jac_compile,
-        "jacobian_s": jac_s,
-        "fit_s": fit_s,
-        "fit_steps": result.steps,
-        "fit_evaluations": result.evaluations,
-        "fit_converged": result.converged,
-        "fitted": dict(zip(result.names, map(float, result.values), strict=True)),
-        "std_error": dict(zip(result.names, result.errors, strict=True)),
-        "rss_before_fit_mb": rss_before,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "temp_mb": temp_mb,
+        "wall_s": wall,
+        "fit_wall_s": doc.get("wall_time_s"),
+        "steps": doc["steps"],
+        "evaluations": doc.get("evaluations"),
+        "loss_final": doc["loss_final"],
+        "converged": doc["converged"],
+        "stop_reason": doc.get("stop_reason"),
+        "optimizer": doc.get("settings", {}).get("optimizer"),
+        "parameters": doc["parameters"],
+        "profiles": [p["parameter"] for p in doc.get("profiles") or []],
     }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoints", nargs="+", default=["default", "64", "2048"])
-    parser.add_argument("--times", type=int, default=200)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--fit-steps", type=int, default=60)
-    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--variants", nargs="+", default=["default", "lm", "lbfgs", "adam"])
+    parser.add_argument("--source", type=pathlib.Path, default=None)
+    parser.add_argument("--out", type=pathlib.Path, default=HERE / "results" / "calibration.json")
     args = parser.parse_args()
-    if args.worker:
-        c = None if args.checkpoints[0] == "default" else int(args.checkpoints[0])
-        print(json.dumps(worker(c, args.times, args.repeats, args.fit_steps)))
-        return
     rows = []
-    for c in args.checkpoints:
-        cmd = [
-            sys.executable,
-            __file__,
-            "--worker",
-            "--checkpoints",
-            c,
-            "--times",
-            str(args.times),
-            "--repeats",
-            str(args.repeats),
-            "--fit-steps",
-            str(args.fit_steps),
-        ]
-        print(f"... checkpoints = {c}", file=sys.stderr)
-        done = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = pathlib.Path(tmp)
+        for name in args.variants:
+            folder = tmp / name
+            folder.mkdir()
+            study = variant_study(folder, VARIANTS[name])
+            cache = folder / "cache"
+            row = {"variant": name}
+            for phase in ("cold", "warm"):
+                print(f"... {name}: {phase}", file=sys.stderr)
+                out = folder / f"out_{phase}"
+                row[phase] = run_cli(study, out, cache, args.source)
+                shutil.rmtree(out, ignore_errors=True)
+            rows.append(row)
+    losses = [r[p]["loss_final"] for r in rows for p in ("cold", "warm") if "loss_final" in r[p]]
+    best = min(losses) if losses else None
     import jax
 
     doc = {
-        "benchmark": "calibration fit, Table 2 case (5,003 s), 4 parameters, lbfgs",
+        "benchmark": "mole-jax calibrate calibration/joint.toml (2 references, 7 parameters)",
+        "source": str(args.source) if args.source else "this checkout",
         "machine": {
             "platform": platform.platform(),
-            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
             "jax": jax.__version__,
-            "devices": [str(d) for d in jax.devices()],
         },  # fmt: skip
+        "best_loss": best,
         "results": rows,
     }
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "calibration.json").write_text(json.dumps(doc, indent=2) + "\n")
-    print("| checkpoints | forward [s] | compile [s] | step (value+grad) [s] | jacobian [s] "
-          "| fit [s] (steps/evals) | RSS before / peak [MB] | XLA temp [MB] |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        temp = "n/a" if r["temp_mb"] is None else f"{r['temp_mb']:.1f}"
-        print(
-            f"| {r['checkpoints']} | {r['forward_s']:.3f} | {r['compile_s']:.1f} | "
-            f"{r['step_s']:.3f} | {r['jacobian_s']:.3f} | {r['fit_s']:.1f} "
-            f"({r['fit_steps']}/{r['fit_evaluations']}) | {r['rss_before_fit_mb']:.0f} / "
-            f"{r['peak_rss_mb']:.0f} | {temp} |"
-        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=2) + "\n")
+    print("\n".join(table(doc)))
+    write_section()
+
+
+def table(doc: dict) -> list[str]:
+    """One run of the benchmark as a markdown table."""
+    best = doc["best_loss"]
+    out = ["| variant | optimizer | cold wall [s] | warm wall [s] | steps | final loss | "
+           "loss / best | converged |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in doc["results"]:
+        c, w = r["cold"], r["warm"]
+        if "error" in c:
+            out.append(f"| {r['variant']} | error: {c['error']} | | | | | | |")
+            continue
+        ratio = c["loss_final"] / best if best else float("nan")
+        out.append(f"| {r['variant']} | {c['optimizer']} | {c['wall_s']:.1f} | "
+                   f"{w.get('wall_s', float('nan')):.1f} | {c['steps']} | {c['loss_final']:.4g} "
+                   f"| {ratio:.4g} | {c['converged']} |")  # fmt: skip
+    return out
+
+
+def write_section() -> None:
+    """The ``calibration`` section of RESULTS.md, from the JSON files present."""
+    now = HERE / "results" / "calibration.json"
+    before = HERE / "results" / "calibration_before.json"
+    if not now.is_file():
+        return
+    lines = [
+        "<!-- calibration:begin -->",
+        "## Calibration end to end (`benchmarks/bench_calibration.py`, results/calibration.json)",
+        "",
+        "`mole-jax calibrate calibration/joint.toml` (2 references, 7 parameters) as fresh "
+        "processes, import included; cold: empty compilation cache; warm: the second process "
+        "on the cache the first left. Loss / best: against the lowest loss any variant of "
+        "either table reached.",
+        "",
+    ]
+    docs = [("now", json.loads(now.read_text()))]
+    if before.is_file():
+        old = json.loads(before.read_text())
+        docs.insert(0, (f"before ({old['source']})", old))
+    best = min(d["best_loss"] for _, d in docs if d["best_loss"] is not None)
+    for label, d in docs:
+        m = d["machine"]
+        lines += [f"**{label}** ({m['platform']}, {m['cpus']} CPUs, jax {m['jax']})", "",
+                  *table({**d, "best_loss": best}), ""]  # fmt: skip
+    lines.append("<!-- calibration:end -->")
+    block = "\n".join(lines)
+    results = HERE / "RESULTS.md"
+    text = results.read_text() if results.is_file() else ""
+    pattern = re.compile(r"<!-- calibration:begin -->.*?<!-- calibration:end -->", re.S)
+    text = (
+        pattern.sub(lambda _: block, text) if pattern.search(text) else text + "\n" + block + "\n"
+    )
+    results.write_text(text)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
-"""Render ``results/results.json`` (and ``results/calibration.json``) as ``RESULTS.md``.
+"""Render ``results/results.json`` (and ``results/calibration_memory.json``) as
+``RESULTS.md``, keeping the sections other scripts write there between
+``<!-- name:begin -->`` and ``<!-- name:end -->`` markers.
 
 ``python benchmarks/report.py [--results results/results.json] [--out RESULTS.md]``
 
@@ -9,6 +11,7 @@ analysis of what limits each one is kept in ``LIMITS`` below, next to the number
 import argparse
 import json
 import pathlib
+import re
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -428,7 +431,8 @@ def _float32(f: dict) -> list[str]:
 def _calibration(c: dict) -> list[str]:
     rows = c.get("results", [])
     out = [
-        "## Calibration fit (`benchmarks/bench_calibration.py`, results/calibration.json)",
+        "## Calibration gradient memory (`benchmarks/calibration_memory.py`, "
+        "results/calibration_memory.json)",
         "",
         f"{c.get('benchmark', '')}",
         "",
@@ -450,7 +454,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description="Render RESULTS.md from results JSON.")
     parser.add_argument("--results", type=pathlib.Path, default=HERE / "results" / "results.json")
     parser.add_argument(
-        "--calibration", type=pathlib.Path, default=HERE / "results" / "calibration.json"
+        "--calibration", type=pathlib.Path, default=HERE / "results" / "calibration_memory.json"
     )
     parser.add_argument("--out", type=pathlib.Path, default=HERE / "RESULTS.md")
     args = parser.parse_args(argv)
@@ -458,7 +462,15 @@ def main(argv=None) -> int:
     calibration = None
     if args.calibration.is_file():
         calibration = json.loads(args.calibration.read_text())
-    args.out.write_text(render(results, calibration))
+    kept = ""
+    if args.out.is_file():
+        blocks = re.findall(r"<!-- (\w+):begin -->.*?<!-- \1:end -->", args.out.read_text(), re.S)
+        text = args.out.read_text()
+        kept = "".join(
+            "\n" + re.search(rf"<!-- {b}:begin -->.*?<!-- {b}:end -->", text, re.S)[0] + "\n"
+            for b in blocks
+        )
+    args.out.write_text(render(results, calibration) + kept)
     print(f"wrote {args.out}")
     return 0
 

@@ -2,10 +2,11 @@
 
 ``python benchmarks/run_all.py [--quick] [--calibration]``
 
-Runs `bench.py` (all five sections, in this process), then, with ``--calibration`` and if
-``bench_calibration.py`` exists, that script in a subprocess (it writes
-``results/calibration.json``); `report.py` then renders ``RESULTS.md`` from both JSON
-files (an existing ``calibration.json`` is included without ``--calibration``).
+Runs `bench.py` (all five sections, in this process), then, with ``--calibration``,
+``calibration_memory.py`` and ``bench_calibration.py`` in subprocesses (they write
+``results/calibration_memory.json``, and ``results/calibration.json`` with its own section
+of ``RESULTS.md``); `report.py` then renders ``RESULTS.md`` from the JSON files, keeping
+the sections that other scripts wrote between markers.
 """
 
 import argparse
@@ -31,9 +32,9 @@ def main(argv=None) -> int:
     import report
 
     bench.main(["--out", str(args.results)] + (["--quick"] if args.quick else []))
-    script = HERE / "bench_calibration.py"
-    if args.calibration and script.is_file():
-        subprocess.run([sys.executable, str(script)], check=True)
+    if args.calibration:
+        for script in ("calibration_memory.py", "bench_calibration.py"):
+            subprocess.run([sys.executable, str(HERE / script)], check=True)
     report.main(["--results", str(args.results), "--out", str(args.report)])
     return 0
 

@@ -54,10 +54,11 @@ def reference():
 
 
 def _traces():
-    """How often the compiled loss-and-gradient and Jacobian have been traced."""
+    """How often the compiled loss-and-gradient has been traced, and the residuals'
+    Jacobian compiled."""
     return {
         "loss_and_grad": eqx.debug.get_num_traces(_problem.loss_and_grad),
-        "jacobian": eqx.debug.get_num_traces(_problem.jacobian),
+        "evaluation": _problem.evaluation_program.compilations,
     }
 
 
@@ -70,7 +71,7 @@ def traces_before():
 def recovery(reference, traces_before):
     return mj.calibrate(
         [mj.Reference(START_CONFIG, reference)], FITTED, optimizer="lbfgs", steps=80,
-        progress=False,
+        progress=False, profile="none",
     )  # fmt: skip
 
 
@@ -79,20 +80,27 @@ def test_recovers_identifiable_parameters(recovery):
     assert r.converged, r.stop_reason
     assert r.loss_final < 1e-3 * r.loss_initial
     # Stated tolerances (relative): the data pin K_P1 and C_theta to < 0.1 %, C_x to
-    # ~2 % and K_D1 to ~10 % (1 sigma); allow about three standard errors.
-    tolerance = {"control.kp[0]": 0.01, "control.kd[0]": 0.4, "damping.cx": 0.1,
-                 "damping.ctheta": 0.01}  # fmt: skip
-    for key, truth in TRUTH.items():
-        fit, err = r.parameters[key], r.std_error[key]
-        assert abs(fit - truth) < tolerance[key] * truth, (key, fit, truth)
+    # ~2 % (1 sigma); allow about three standard errors.
+    tolerance = {"control.kp[0]": 0.01, "damping.cx": 0.1, "damping.ctheta": 0.01}
+    for key, tol in tolerance.items():
+        truth, fit, err = TRUTH[key], r.parameters[key], r.std_error[key]
+        assert abs(fit - truth) < tol * truth, (key, fit, truth)
         # The reported standard errors cover the truth.
         assert err is not None and err > 0
         assert abs(fit - truth) < 3 * err, (key, fit, err, truth)
-    assert not any("cannot determine" in w for w in r.warnings), r.warnings
+    # K_D1 acts on the rate error, which is large only just after a jump of the planned
+    # rate: samples 3.3 s apart cannot see the transients, and the one sample on a jump
+    # (the plan's end, the last sample: two-valued forces, left out) is not fitted. The
+    # report says K_D1 is poorly determined.
+    assert [e["t"] for e in r.jump_samples] == [pytest.approx(r.references[0]["t"][-1])]
+    assert (
+        r.relative_std_error["control.kd[0]"] is None or r.relative_std_error["control.kd[0]"] > 1
+    )
+    assert any("control.kd[0]" in w and "poorly determined" in w for w in r.warnings)
     # RMS residual after the fit is at the noise level, and far below the start.
     for c in cal.CHANNELS:
         assert r.rms_after["ref0"][c] <= r.rms_before["ref0"][c] * 1.0001
-    assert r.rms_after["ref0"]["P"] < 3 * NOISE * np.std(r.references[0]["data"]["P"])
+    assert r.rms_after["ref0"]["P"] < 3 * NOISE * np.nanstd(r.references[0]["data"]["P"])
     corr = np.asarray(r.correlation)
     assert corr.shape == (4, 4) and np.allclose(corr, corr.T) and np.allclose(np.diag(corr), 1)
 
@@ -111,6 +119,12 @@ def test_non_identifiable_combination_is_flagged(reference, recovery):
     assert r.std_error["soil.friction"] is None and r.std_error["soil.density"] is None
     # The well-determined ones keep finite errors.
     assert r.std_error["damping.ctheta"] is not None
+    # By default the undetermined ones are profiled, and the profile is flat: open
+    # intervals (the ratio moves freely; along the grid the other one compensates).
+    profiled = {p["parameter"]: p for p in r.profiles}
+    assert set(profiled) == {"soil.friction", "soil.density"}
+    for p in profiled.values():
+        assert not p["bounded"] and max(d for d in p["delta_chi2"] if d is not None) < 1.0, p
 
 
 def test_gradient_matches_finite_differences(reference, recovery):
@@ -133,7 +147,7 @@ def test_gradient_matches_finite_differences(reference, recovery):
 def test_adam_descends_without_recompiling(reference, recovery):
     r = mj.calibrate(
         [mj.Reference(START_CONFIG, reference)], FITTED, optimizer="adam", steps=15,
-        learning_rate=0.1, progress=False,
+        learning_rate=0.1, progress=False, profile="none",
     )  # fmt: skip
     assert r.steps == 15 and len(r.loss_history) == 16
     assert r.loss_history[-1] < 0.2 * r.loss_history[0]
@@ -159,26 +173,145 @@ class _RecordingMeter(AbstractProgressMeter):
         self.events.append(("message", text))
 
 
-def test_progress_meter_and_callback(reference, recovery):
+@pytest.mark.parametrize("optimizer", ["lm", "lbfgs"])
+def test_progress_meter_and_callback(reference, recovery, optimizer):
     refs = [mj.Reference(START_CONFIG, reference)]
     meter = _RecordingMeter()
-    mj.calibrate(refs, FITTED, steps=3, progress=meter)
+    mj.calibrate(refs, FITTED, steps=3, progress=meter, optimizer=optimizer, profile="none")
     kinds = [e[0] for e in meter.events]
-    # Three tasks: compiling, optimising (with a total), the statistics.
-    assert kinds.count("init") == kinds.count("close") == 3
-    assert ("init", "optimising", 3) in meter.events
+    # Compiling, optimising (with a total) and, for L-BFGS, the statistics' Jacobian.
+    label = "optimising (Levenberg-Marquardt)" if optimizer == "lm" else "optimising"
+    assert kinds.count("init") == kinds.count("close") == (2 if optimizer == "lm" else 3)
+    assert ("init", label, 3) in meter.events
     steps = [e for e in meter.events if e[0] == "step"]
     assert [e[1] for e in steps] == [1, 2, 3] and all(e[2].startswith("loss ") for e in steps)
     calls = []
-    r = mj.calibrate(refs, FITTED, steps=3, progress=lambda *a: calls.append(a))
+    r = mj.calibrate(refs, FITTED, steps=3, progress=lambda *a: calls.append(a),
+                     optimizer=optimizer, profile="none")  # fmt: skip
     assert [c[0] for c in calls] == [1, 2, 3] and [c[1] for c in calls] == r.loss_history[1:]
 
 
 def test_compiles_once(recovery, traces_before):
-    # All fits of this file (same structure, new values) used one trace of the loss.
+    # All fits of this file (same structure, new values) used one trace of the loss, and
+    # one compilation of the residuals' Jacobian per batch size: 1 (fits, statistics) and
+    # 9 (the profiles' grid).
     traces = _traces()
     assert traces["loss_and_grad"] - traces_before["loss_and_grad"] == 1
-    assert traces["jacobian"] - traces_before["jacobian"] == 1
+    shapes = {s[0][0] for s in _problem.evaluation_program.structures() if s[0][0][1] == 4}
+    assert shapes <= {(1, 4), (9, 4)}, shapes
+    assert traces["evaluation"] - traces_before["evaluation"] <= len(shapes)
+
+
+# --------------------------------------------------------------------------------------
+# The default optimiser, real data (outliers, gaps, plan jumps), profiles
+# --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lm_fit(reference, traces_before):
+    return mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED, progress=False,
+                        profile="none")  # fmt: skip
+
+
+def test_default_converges_to_the_best_loss(lm_fit, recovery):
+    # Levenberg-Marquardt (the default) from 2.5x off: converged in tens of iterations
+    # (one Jacobian each), to a loss no worse than L-BFGS's, at the same values of the
+    # parameters the data determine (within half a standard error: K_D1, undetermined,
+    # ends elsewhere, and the others correlate with it a little).
+    r = lm_fit
+    assert r.settings["optimizer"] == "lm" and r.converged, r.stop_reason
+    assert r.steps <= 60 and r.evaluations == r.steps + 1, (r.steps, r.evaluations)
+    assert r.loss_final <= recovery.loss_final * (1 + 1e-6), (r.loss_final, recovery.loss_final)
+    for name, v, e in zip(r.names, r.values, r.errors, strict=True):
+        if r.relative_std_error[name] is not None and r.relative_std_error[name] < 1:
+            assert abs(v - recovery.parameters[name]) < 0.1 * e, (
+                name,
+                v,
+                recovery.parameters[name],
+            )
+    assert r.gauss_newton_decrement < 1e-6
+
+
+def _with_outlier(reference, k=30, channel="x", size=50.0):
+    data = {c: np.array(v, copy=True) for c, v in reference.items()}
+    data[channel][k] += size * NOISE * np.std(reference[channel])
+    return data
+
+
+def test_outlier_reported_and_robust_fit_ignores_it(reference, lm_fit):
+    # One gross outlier (50 noise standard deviations in x at t_30).
+    data = _with_outlier(reference)
+    plain = mj.calibrate([mj.Reference(START_CONFIG, data)], FITTED, progress=False,
+                         profile="none")  # fmt: skip
+    top = plain.outliers[0]
+    assert (top["channel"], top["t"]) == ("x", float(reference["t"][30])), plain.outliers[:3]
+    assert abs(top["z"]) > 20 and any("outlier" in w for w in plain.warnings)
+    robust = mj.calibrate([mj.Reference(START_CONFIG, data)], FITTED, progress=False,
+                          profile="none", robust=True)  # fmt: skip
+    assert robust.converged and robust.settings["loss"] == "huber"
+    assert robust.outliers and robust.outliers[0]["t"] == top["t"]
+    shift_plain, shift_robust = [], []
+    for j, err in enumerate(lm_fit.errors):
+        shift_plain.append(abs(plain.values[j] - lm_fit.values[j]) / err)
+        shift_robust.append(abs(robust.values[j] - lm_fit.values[j]) / err)
+    # Robust: no estimate moves by more than one standard error of the clean fit; the
+    # plain fit is pulled further.
+    assert max(shift_robust) < 1.0, shift_robust
+    assert max(shift_plain) > max(shift_robust), (shift_plain, shift_robust)
+
+
+def test_missing_values_are_left_out(reference, lm_fit):
+    data = {c: np.array(v, copy=True) for c, v in reference.items()}
+    data["P"][[3, 10, 11]] = np.nan
+    data["x"][40] = np.nan
+    problem = mj.build_problem([mj.Reference(START_CONFIG, data)], FITTED)
+    (r,) = problem.refs
+    # 4 missing, and the forces of the last sample (on the plan's end: a jump).
+    assert r.mask.sum() == 6 * N_TIMES - 4 - 3 and np.all(np.isfinite(r.obs))
+    assert any("missing values" in w and "P: 3" in w and "x: 1" in w for w in problem.warnings)
+    fit = mj.calibrate([mj.Reference(START_CONFIG, data)], FITTED, progress=False,
+                       profile="none")  # fmt: skip
+    assert fit.converged and all(v is not None for v in fit.rms_after["ref0"].values())
+    for j, err in enumerate(lm_fit.errors):
+        assert abs(fit.values[j] - lm_fit.values[j]) < err
+    with pytest.raises(
+        mj.ConfigError, match=r"column x has NaN or missing values \(first at row 41"
+    ):
+        mj.build_problem([mj.Reference(START_CONFIG, data, missing="error")], FITTED)
+
+
+def test_forces_on_a_plan_jump_are_left_out(reference):
+    # The plan's end (the last sample, the run's duration) is a jump of the planned rate
+    # to 0: the model's forces are two-valued there. Whichever side a log recorded, P, F,
+    # M there are not fitted (the positions are); nowhere else.
+    run = mj.load_run(TRUTH_CONFIG)
+    k = N_TIMES - 1
+    sol = mj.simulate(run.model, reference["t"], run.solver)
+    sides = [np.asarray(run.model.driver.forces(reference["t"][k], sol.ys[k], run.model.robot, c))
+             for c in ("left", "right")]  # fmt: skip
+    assert abs(sides[0][0] - sides[1][0]) > 5 * NOISE * np.std(reference["P"])
+    for side in sides:
+        data = {c: np.array(v, copy=True) for c, v in reference.items()}
+        data["P"][k], data["F"][k], data["M"][k] = side
+        problem = mj.build_problem([mj.Reference(TRUTH_CONFIG, data)], FITTED)
+        (r,) = problem.refs
+        assert [e["t"] for e in r.jump_samples] == [float(reference["t"][k])]
+        assert r.jump_samples[0]["channels"] == ["P", "F", "M"]
+        assert r.mask[k].tolist() == [1, 1, 1, 0, 0, 0] and r.mask.sum() == 6 * N_TIMES - 3
+        assert any("left out" in w and f"{reference['t'][k]:g}" in w for w in problem.warnings)
+
+
+def test_profile_of_a_well_determined_parameter_matches_gauss_newton(reference, lm_fit):
+    r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED, progress=False,
+                     profile=["damping.ctheta"])  # fmt: skip
+    (pr,) = r.profiles
+    assert pr["parameter"] == "damping.ctheta" and pr["bounded"]
+    lo, hi = pr["interval_95"]
+    wlo, whi = pr["gauss_newton_95"]
+    j = r.names.index("damping.ctheta")
+    width = whi - wlo
+    assert lo < r.values[j] < hi
+    assert abs(lo - wlo) < 0.15 * width and abs(hi - whi) < 0.15 * width, (pr, wlo, whi)
 
 
 # --------------------------------------------------------------------------------------
@@ -329,7 +462,13 @@ def _bad_cases(d, reference):
         "unreadable data file": dict(data="garbage.csv"),
         "no usable column": dict(data="no_channels.csv"),
         "time not increasing": dict(data="not_increasing.csv"),
-        "NaN values": dict(data="nan.csv"),
+        "NaN values refused": dict(data="nan.csv", ref='missing = "error"'),
+        "bad missing option": dict(ref='missing = "skip"'),
+        "bias of an unknown channel": dict(ref='bias = ["Q"]'),
+        "offset with bad bounds": dict(ref="offset = [0.5, 1.0]"),
+        "robust with adam": dict(fit='optimizer = "adam"\nrobust = true'),
+        "starts not an integer": dict(fit="starts = 2.5"),
+        "profile of an unknown key": dict(fit='profile = ["damping.cz"]'),
         "unknown key": dict(params=["damping.cz"]),
         "non-fittable key": dict(params=["plan.radius"]),
         "index out of range": dict(params=["control.kp[3]"]),

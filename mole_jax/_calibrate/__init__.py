@@ -1,19 +1,25 @@
 """Calibration: fit damping, PD gains and soil parameters to reference trajectories.
 
 The fit minimises a weighted least-squares (optionally robust) misfit between the model
-and one or more reference trajectories, by gradient descent through the diffrax solve,
-and reports how well the data determine the parameters. One concept per module:
+and one or more reference trajectories, by Levenberg-Marquardt on the forward-mode
+Jacobian through the diffrax solve (or Adam / L-BFGS on its gradient), and reports how
+well the data determine the parameters (``docs/calibration.md``). One concept per module:
 
 - `_references`: reference data (`read_reference_csv`, `Reference`), their channels,
-  scales and save times;
-- `_parameters`: fittable keys (`FITTABLE`), list components, bounds, frozen keys and
-  the ties of the configuration's defaults (``cy`` follows ``cx``);
+  scales, missing values, samples on plan jumps, sensor offsets and biases;
+- `_parameters`: fittable keys (`FITTABLE`), list components, sensor parameters, bounds,
+  frozen keys and the ties of the configuration's defaults (``cy`` follows ``cx``);
 - `_transforms`: natural parameters <-> the unconstrained ones the optimisers move;
-- `_problem`: the loss and its compiled gradient and Jacobian (`CalibrationProblem`,
-  `build_problem`);
-- `_optimisers` and `_convergence`: Adam and L-BFGS, and the one convergence rule;
+- `_problem`: the loss, its compiled gradient, and the one compiled program of residuals
+  and their Jacobian for a batch of points (`CalibrationProblem`, `build_problem`);
+- `_lm`: batched Levenberg-Marquardt, the default optimiser;
+- `_optimisers` and `_convergence`: Adam and L-BFGS, and the convergence rules;
 - `_statistics`: Gauss-Newton covariance, correlations, identifiability warnings;
-- `_result`: `CalibrationResult` (``fit.json``) and `plot_fit`;
+- `_outliers`: robust residual scales, outliers, the robust fit's ``delta``;
+- `_multistart`: starting points and the distinct optima of a multi-start fit;
+- `_profile`: profile likelihood intervals;
+- `_posterior`: posterior samples by NUTS (optional extra ``posterior``);
+- `_result`: `CalibrationResult` (``fit.json``) and `plot_fit`; `_report`: ``fit.html``;
 - `_study`: study files (`load_study`, `Study`);
 - `_calibrate`: `calibrate`, which runs the pieces in order.
 """
@@ -21,18 +27,21 @@ and reports how well the data determine the parameters. One concept per module:
 from ._calibrate import calibrate as calibrate
 from ._convergence import GN_DECREMENT_TOL as GN_DECREMENT_TOL
 from ._optimisers import OPTIMIZERS as OPTIMIZERS, SCHEDULES as SCHEDULES
+from ._outliers import OUTLIER_THRESHOLD as OUTLIER_THRESHOLD
 from ._parameters import FITTABLE as FITTABLE
 from ._problem import (
     LOSSES as LOSSES,
     CalibrationProblem as CalibrationProblem,
     build_problem as build_problem,
 )
+from ._profile import CHI2_95 as CHI2_95
 from ._references import (
     CHANNEL_UNITS as CHANNEL_UNITS,
     CHANNELS as CHANNELS,
     Reference as Reference,
     read_reference_csv as read_reference_csv,
 )
+from ._report import write_report as write_report
 from ._result import CalibrationResult as CalibrationResult, plot_fit as plot_fit
 from ._statistics import (
     CORRELATION_WARN as CORRELATION_WARN,

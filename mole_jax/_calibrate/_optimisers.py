@@ -26,7 +26,8 @@ import optax
 from .._progress import AbstractProgressMeter
 from ._convergence import NOISE_FLOOR, Convergence
 
-OPTIMIZERS = ("adam", "lbfgs")
+#: The optimisers, the default first: Levenberg-Marquardt (`_lm`), Adam, L-BFGS.
+OPTIMIZERS = ("lm", "adam", "lbfgs")
 SCHEDULES = ("cosine", "exponential", "constant")
 #: Default `learning_rate` per optimiser: Adam's initial rate, L-BFGS's first trial step.
 DEFAULT_LEARNING_RATE = {"adam": 0.05, "lbfgs": 1.0}

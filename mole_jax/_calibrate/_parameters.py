@@ -29,7 +29,7 @@ from .._config import BY_NAME, KEYS, Key, soil_model_of
 from .._control import PDTracking
 from .._dynamics import Model
 from .._errors import ConfigError, closest
-from ._references import PreparedReference
+from ._references import CHANNELS as _CHANNELS, PreparedReference
 from ._transforms import TRANSFORMS
 
 
@@ -86,19 +86,32 @@ def parse_key(key: Any) -> tuple[str, int | None]:
 
 @dataclasses.dataclass
 class Component:
-    """One scalar parameter: a key, or one component of a list key."""
+    """One scalar parameter: a key, or one component of a list key; or a sensor
+    parameter of one reference (``kind`` ``"offset"``: its time offset, s; ``"bias"``: a
+    channel's bias, in channel units), which may have either sign."""
 
-    name: str  # "damping.cx" or "control.kp[1]"
-    key: str  # the base key
+    name: str  # "damping.cx", "control.kp[1]", "push.offset", "push.bias.P"
+    key: str  # the base key ("offset" or "bias" for sensor parameters)
     index: int | None  # component of a list key
     start: float
     lo: float = 0.0
     hi: float = math.inf
     transform: str = "log"
     frozen: bool = False
+    kind: str = "model"  # "model", "offset" or "bias"
+    reference: int | None = None  # the sensor parameter's reference
+    channel: str | None = None  # the bias's channel
+    scale: float = 1.0  # a sensor parameter's natural unit (the "linear" transform's)
+
+    @property
+    def signed(self) -> bool:
+        """A sensor parameter: either sign, statistics in ``p`` rather than ``log p``."""
+        return self.kind != "model"
 
     def matches(self, spec: str) -> bool:
         """Whether the key ``spec`` (``"control.kp"`` or ``"control.kp[1]"``) names it."""
+        if self.signed:
+            return spec.strip() == self.name
         base, index = parse_key(spec)
         return self.key == base and (index is None or index == self.index)
 
@@ -157,6 +170,24 @@ def expand(keys: Sequence[str], refs: list[PreparedReference],
     return list(comps.values())
 
 
+def sensor_components(refs: list[PreparedReference]) -> list[Component]:
+    """The references' fitted time offsets and channel biases (`Reference.offset`,
+    `Reference.bias`), starting at 0."""
+    comps = []
+    for i, r in enumerate(refs):
+        if r.offset is not None:
+            lo, hi = r.offset
+            comps.append(Component(name=f"{r.name}.offset", key="offset", index=None,
+                                   start=0.0, lo=lo, hi=hi, kind="offset", reference=i,
+                                   scale=max(abs(lo), abs(hi))))  # fmt: skip
+        for c in r.bias:
+            j = _CHANNELS.index(c)
+            comps.append(Component(name=f"{r.name}.bias.{c}", key="bias", index=None, start=0.0,
+                                   lo=-math.inf, hi=math.inf, transform="linear", kind="bias",
+                                   reference=i, channel=c, scale=float(r.scale[j])))  # fmt: skip
+    return comps
+
+
 def by_key(keys: Sequence[str], comps: list[Component], value_of: Callable) -> dict:
     """``value_of(component)`` by requested key: a list for a whole list key."""
     out = {}
@@ -187,7 +218,10 @@ def apply_options(comps: list[Component], transform, bounds, frozen) -> None:
 
 
 def _hits(comps: list[Component], spec: str, option: str) -> list[Component]:
-    hits = [c for c in comps if c.matches(spec)]
+    sensor = [c for c in comps if c.signed and c.matches(spec)]
+    if sensor:
+        return sensor
+    hits = [c for c in comps if not c.signed and c.matches(spec)]
     if not hits:
         raise ConfigError(f"{option}: {spec} is not among the fitted parameters")
     return hits
@@ -200,12 +234,13 @@ def _apply_transforms(comps: list[Component], transform) -> None:
         raise ConfigError(
             f"transform must be one of {TRANSFORMS} or a table by key, got {transform!r}"
         )
+    model = [c for c in comps if not c.signed]
     for spec, kind in transform.items():
         if kind not in TRANSFORMS:
             raise ConfigError(
                 f"transform.{spec} must be one of {', '.join(TRANSFORMS)}, got {kind!r}"
             )
-        for c in comps if spec == "*" else _hits(comps, spec, "transform"):
+        for c in model if spec == "*" else _hits(model, spec, "transform"):
             c.transform = kind
 
 
@@ -219,12 +254,15 @@ def _apply_bounds(comps: list[Component], bounds: dict) -> None:
         if not ok:
             raise ConfigError(f"bounds.{spec} must be [lower, upper] (numbers; upper may be inf)")
         lo, hi = float(pair[0]), float(pair[1])
-        if not (0 <= lo < hi) or math.isnan(hi):
-            raise ConfigError(
-                f"bounds.{spec} must satisfy 0 <= lower < upper, got [{lo:g}, {hi:g}]"
-            )
-        for c in _hits(comps, spec, "bounds"):
+        hits = _hits(comps, spec, "bounds")
+        signed = all(c.signed for c in hits)
+        if not ((signed or 0 <= lo) and lo < hi) or math.isnan(hi):
+            need = "lower < upper" if signed else "0 <= lower < upper"
+            raise ConfigError(f"bounds.{spec} must satisfy {need}, got [{lo:g}, {hi:g}]")
+        for c in hits:
             c.lo, c.hi = lo, hi
+            if c.kind == "bias" and math.isfinite(lo) and math.isfinite(hi):
+                c.transform = "log"  # resolved to "logistic" by the bounds
 
 
 # --------------------------------------------------------------------------------------
@@ -250,6 +288,8 @@ def assignments(refs: list[PreparedReference], free: list[Component]) -> tuple[l
         marked = unflatten(jnp.arange(flat.size, dtype=flat.dtype))  # leaf -> its position
         a, keep = np.zeros((flat.size, len(free))), np.ones(flat.size)
         for j, c in enumerate(free):
+            if c.signed:
+                continue  # a sensor parameter sets no model leaf
             for key, factor in [(c.key, 1.0), *_ties(r.raw, c.key, fitted_bases)]:
                 leaf = _leaf(key, marked)
                 if isinstance(leaf, _Absent):

@@ -24,17 +24,22 @@ temporaries of the value-and-gradient 0.1 MB with 64 checkpoints, 0.2 MB by defa
 0.9 MB with 2,048, at the same ~0.07 s per gradient; the process peak (~1.3 GB) is XLA's
 compilation, not the checkpoints.
 
-The **Jacobian** ``J = d res / d log p`` of the statistics (`_statistics`) is computed by
-``jax.jacfwd`` through the solve (``diffrax.ForwardMode``).
+The **Jacobian** ``J = d res / d log p`` of the residuals (`evaluation_program`,
+``jax.jacfwd`` through the solve with ``diffrax.ForwardMode``) serves the default
+Levenberg-Marquardt fit (`_lm`, in ``u`` by the chain rule), the statistics
+(`_statistics`), multi-start fits and profiles: it takes a batch of points, and the
+references of one structure are stacked so that one compiled solve serves them.
 
-`loss_and_grad` and `jacobian` are compiled once per structure (transforms, loss, solver
-configurations, model structure): new values, starting points, tolerances or data of the
-same shapes reuse them. ``eqx.debug.get_num_traces`` counts their compilations.
+`loss_and_grad` (Adam, L-BFGS) and `evaluation_program` are compiled once per structure
+(transforms, loss, solver configurations, model structure, batch size): new values,
+starting points, tolerances or data of the same shapes reuse them
+(``eqx.debug.get_num_traces(loss_and_grad)``, ``evaluation_program.compilations``).
 """
 
 import dataclasses
 import math
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import diffrax
 import equinox as eqx
@@ -45,10 +50,19 @@ from jaxtyping import Array, Bool, Float
 
 from .._dynamics import Model
 from .._errors import ConfigError
+from .._program import Program
 from .._simulate import SolverConfig, solve
 from ._checks import check_choice, check_integer, check_positive
-from ._parameters import Component, apply_options, assignments, expand, flat_leaves
-from ._references import PreparedReference, Reference, prepare_reference
+from ._lm import Evaluation
+from ._parameters import (
+    Component,
+    apply_options,
+    assignments,
+    expand,
+    flat_leaves,
+    sensor_components,
+)
+from ._references import CHANNELS, PreparedReference, Reference, prepare_reference
 from ._transforms import from_natural, resolved_kind, to_natural
 
 LOSSES = ("l2", "huber", "cauchy")
@@ -64,18 +78,26 @@ def rho(res, loss: str, delta):
     return res**2
 
 
+def _channels(model: Model, t, z):
+    """``x, y, theta, P, F, M`` of state ``z`` at time ``t``."""
+    p, f, m = model.driver.forces(t, z, model.robot)
+    return jnp.concatenate([z[:3], jnp.stack([p, f, m])])
+
+
 def _predict(model: Model, ts, solver: SolverConfig):
-    """``(n, 6)`` predictions of ``x, y, theta, P, F, M`` at ``ts`` and the run's ok flag."""
+    """``(n, 6)`` predictions of ``x, y, theta, P, F, M`` at ``ts`` and the run's ok
+    flag."""
     sol = solve(model, ts, solver)
-    ys = sol.ys
-    p, f, m = jax.vmap(lambda t, z: model.driver.forces(t, z, model.robot))(ts, ys)
-    pred = jnp.concatenate([ys[:, :3], jnp.stack([p, f, m], axis=1)], axis=1)
+    pred = jax.vmap(lambda t, z: _channels(model, t, z))(ts, sol.ys)
     return pred, sol.ok
 
 
 class Term(eqx.Module):
     """One reference's part of the loss: its model (leaves ``keep * flat + A p``), data
-    and weight ``a_r = w_r / N_r``. Tolerances are data; the solver is structure."""
+    and weight ``a_r = w_r / N_r``, and its sensor parameters: time offset ``delta =
+    offset . p`` (s) and channel biases ``b = bias p`` (channel units), so that the
+    prediction compared with the data at ``t`` is ``y(max(t + delta, 0)) + b`` (the run
+    is at rest before it starts). Tolerances are data; the solver is structure."""
 
     model: Model
     assign: Float[Array, "leaves params"]
@@ -87,7 +109,10 @@ class Term(eqx.Module):
     weight: Float[Array, ""]
     rtol: Float[Array, ""]
     atol: Float[Array, ""]
+    offset: Float[Array, " params"]
+    bias: Float[Array, "6 params"]
     solver: SolverConfig = eqx.field(static=True)
+    timed: bool = eqx.field(static=True, default=False)  # a time offset is fitted
 
     def model_at(self, p) -> Model:
         """The model with the natural parameters ``p`` (and their ties) in its leaves."""
@@ -99,7 +124,11 @@ class Term(eqx.Module):
         solver = dataclasses.replace(self.solver, rtol=self.rtol, atol=self.atol)
         if adjoint is not None:
             solver = dataclasses.replace(solver, adjoint=adjoint)
-        pred, ok = _predict(self.model_at(p), self.ts, solver)
+        # The save times move with the offset (a static choice: without one they stay
+        # constants, and forward mode carries no tangent through the solver's times).
+        ts = jnp.maximum(self.ts + self.offset @ p, 0.0) if self.timed else self.ts
+        pred, ok = _predict(self.model_at(p), ts, solver)
+        pred = pred + self.bias @ p
         return self.mask * (pred - self.obs) / self.scale, pred, ok
 
 
@@ -147,18 +176,55 @@ def loss_and_grad(u, objective: Objective):
     return value, grad, ok
 
 
-@eqx.filter_jit
-@eqx.debug.assert_max_traces(max_traces=None)
-def jacobian(q, objective: Objective):
-    """``d res / d q`` with ``q = log p`` by forward mode; and the flat residuals, the
-    predictions and the ok flag."""
+def natural(q, signed: tuple[bool, ...]):
+    """``p`` from the statistics' coordinates ``q``: ``log p``, or ``p`` itself for
+    parameters of either sign (sensor offsets and biases)."""
+    return jnp.stack([q[j] if s else jnp.exp(q[j]) for j, s in enumerate(signed)])
 
-    def f(q):
-        res, preds, ok = objective.residuals(jnp.exp(q), diffrax.ForwardMode())
-        flat = jnp.concatenate([r.ravel() for r in res])
-        return flat, (flat, preds, ok)
 
-    return jax.jacfwd(f, has_aux=True)(q)
+def _term_evaluation(q, term: Term, signed: tuple[bool, ...]):
+    """One reference at a batch of points ``q`` ``(B, P)`` (`natural`): flat residuals
+    ``(B, 6n)``, ``d res / d q`` ``(B, 6n, P)`` by forward mode, predictions ``(B, n, 6)``,
+    ok ``(B,)``. (In ``q``, not in the optimisers' ``u``: a parameter at a bound of its
+    transform keeps a finite column, which the statistics need.)"""
+
+    def one(q1):
+        def f(q1):
+            res, pred, ok = term.residuals(natural(q1, signed), diffrax.ForwardMode())
+            flat = res.ravel()
+            return flat, (flat, pred, ok)
+
+        jac, (flat, pred, ok) = jax.jacfwd(f, has_aux=True)(q1)
+        return flat, jac, pred, ok
+
+    return jax.vmap(one)(q)
+
+
+def _group_evaluation(q, terms: Term, signed: tuple[bool, ...]):
+    """`_term_evaluation` for references of one structure, stacked along a leading axis:
+    one compiled solve serves them all."""
+    return jax.vmap(lambda term: _term_evaluation(q, term, signed))(terms)
+
+
+#: The calibration's one compiled program: residuals and their Jacobian for a batch of
+#: points and a group of references of one structure. XLA's optimisation level 1 halves
+#: its compile time against the default (level 2 here) at the same run time (measured on
+#: the 2-core machine: 19 s against 34 s to compile, 0.11 s a call either way).
+evaluation_program = Program(
+    _group_evaluation, "calibration", {"xla_backend_optimization_level": 1}
+)
+
+
+def _stack(terms: Sequence[Term]) -> Term:
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *terms)
+
+
+def _structure(term: Term):
+    """What must match for references to share one compiled solve."""
+    dynamic, static = eqx.partition(term, eqx.is_array)
+    leaves, treedef = jax.tree.flatten(dynamic)
+    return (treedef, tuple((x.shape, x.dtype) for x in leaves),
+            jax.tree.flatten(static)[1])  # fmt: skip
 
 
 # A failure inside the implicit solver's linear solves (lineax raises on non-finite
@@ -183,6 +249,7 @@ class CalibrationProblem:
     p0: np.ndarray
     u0: np.ndarray
     warnings: list[str]
+    _groups: list | None = dataclasses.field(default=None, repr=False)
 
     @property
     def names(self) -> list[str]:
@@ -204,10 +271,85 @@ class CalibrationProblem:
     def to_transformed(self, p) -> np.ndarray:
         return self.objective.from_natural(p)
 
+    def groups(self) -> list[tuple[list[int], Term]]:
+        """The references by structure: their indices and their stacked terms."""
+        if self._groups is None:
+            found: dict = {}
+            for i, term in enumerate(self.objective.terms):
+                found.setdefault(_structure(term), []).append(i)
+            terms = self.objective.terms
+            self._groups = [(idx, _stack([terms[i] for i in idx])) for idx in found.values()]
+        return self._groups
+
+    def evaluate(self, u) -> Evaluation:
+        """Residuals, their Jacobian in ``u``, predictions and ok flags at a batch of
+        points ``u`` ``(B, P)`` (or one point ``(P,)``, as a batch of one): one call of
+        the compiled program per group of references of one structure, the groups in
+        parallel threads (XLA compiles and runs them outside Python's lock)."""
+        u = np.atleast_2d(np.asarray(u, dtype=float))
+        n_b = u.shape[0]
+        q, dqdu = zip(*(self.coordinates(row) for row in u), strict=True)
+        q = jnp.asarray(np.stack(q))
+        signed = tuple(c.signed for c in self.free)
+
+        def run(group):
+            try:
+                out = evaluation_program(q, group[1], signed)
+                return tuple(np.asarray(x) for x in jax.device_get(out))
+            except _RUNTIME_ERRORS:
+                return None
+
+        groups = self.groups()
+        if len(groups) == 1:
+            outs = [run(groups[0])]
+        else:
+            with ThreadPoolExecutor(len(groups)) as pool:
+                outs = list(pool.map(run, groups))
+        n_refs = len(self.refs)
+        res, jac, preds = [None] * n_refs, [None] * n_refs, [None] * n_refs
+        ok = np.ones(n_b, bool)
+        for (idx, _), out in zip(groups, outs, strict=True):
+            for g, i in enumerate(idx):
+                r = self.refs[i]
+                if out is None:
+                    m = r.ts.size * 6
+                    res[i] = np.full((n_b, m), np.nan)
+                    jac[i] = np.full((n_b, m, u.shape[1]), np.nan)
+                    preds[i] = np.full((n_b, r.ts.size, 6), np.nan)
+                    ok &= False
+                    continue
+                res[i], jac[i], preds[i] = out[0][g], out[1][g], out[2][g]
+                ok &= out[3][g].astype(bool)
+        res_all = np.concatenate(res, axis=1)
+        jac_q = np.concatenate(jac, axis=1)
+        finite = np.all(np.isfinite(res_all), axis=1) & np.all(np.isfinite(jac_q), axis=(1, 2))
+        jac_u = jac_q * np.stack(dqdu)[:, None, :]
+        return Evaluation(res_all, jac_u, preds, ok & finite, jac_q)
+
+    def row_weights(self) -> np.ndarray:
+        """``a = w_r / N_r`` per flat residual (0 where the channel is unused)."""
+        return np.concatenate([(r.weight / n) * r.mask.ravel()
+                               for r, n in zip(self.refs, self.counts, strict=True)])  # fmt: skip
+
+    def coordinates(self, u) -> tuple[np.ndarray, np.ndarray]:
+        """The statistics' coordinates ``q(u)`` (`natural`: ``log p``, or ``p`` for
+        sensor parameters) and ``dq/du`` per component (the transforms are
+        elementwise)."""
+        u = jnp.asarray(u, dtype=float)
+        p, dp = jax.jvp(self.objective.to_natural, (u,), (jnp.ones_like(u),))
+        p, dp = np.asarray(p), np.asarray(dp)
+        signed = np.array([c.signed for c in self.free])
+        safe = np.where(signed | ~(p > 0), 1.0, p)  # log of a positive parameter only
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            dqdu = np.where(signed, dp, dp / safe)
+        # A transform saturated at a bound (or underflowed): the parameter cannot move.
+        return np.where(signed, p, np.log(safe)), np.where(np.isfinite(dqdu), dqdu, 0.0)
+
     def jacobian(self, p):
-        """``(J, residuals, predictions, ok)`` at natural ``p``: ``J = d res / d log p``."""
-        jac, (res, preds, ok) = jacobian(jnp.log(jnp.asarray(p, dtype=float)), self.objective)
-        return np.asarray(jac), np.asarray(res), [np.asarray(x) for x in preds], bool(ok)
+        """``(J, residuals, predictions, ok)`` at natural ``p``: ``J = d res / d log p``
+        (one point of `evaluate`)."""
+        ev = self.evaluate(self.to_transformed(p))
+        return ev.jac_log[0], ev.res[0], [x[0] for x in ev.preds], bool(ev.ok[0])
 
 
 def build_problem(
@@ -235,7 +377,7 @@ def build_problem(
     refs = [prepare_reference(r, i, warnings) for i, r in enumerate(references)]
     if len({r.name for r in refs}) != len(refs):
         refs = [dataclasses.replace(r, name=f"{r.name}#{i}") for i, r in enumerate(refs)]
-    comps = expand(parameters, refs, warnings)
+    comps = expand(parameters, refs, warnings) + sensor_components(refs)
     apply_options(comps, transform, bounds, frozen)
     free = [c for c in comps if not c.frozen]
     objective = _objective(refs, free, loss, robust_scale, checkpoints)
@@ -249,21 +391,29 @@ def _objective(refs: list[PreparedReference], free: list[Component], loss: str,
                robust_scale: float, checkpoints: int | None) -> Objective:  # fmt: skip
     adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
     terms = []
-    for r, a, keep in zip(refs, *assignments(refs, free), strict=True):
+    for i, (r, a, keep) in enumerate(zip(refs, *assignments(refs, free), strict=True)):
         # Tolerances travel as data (a new tolerance does not recompile).
         solver = dataclasses.replace(r.run.solver, adjoint=adjoint, rtol=0.0, atol=0.0)
+        offset = np.array([float(c.kind == "offset" and c.reference == i) for c in free])
+        bias = np.zeros((6, len(free)))
+        for j, c in enumerate(free):
+            if c.kind == "bias" and c.reference == i:
+                bias[CHANNELS.index(c.channel), j] = 1.0
         terms.append(Term(
             model=r.run.model, assign=jnp.asarray(a), keep=jnp.asarray(keep),
             ts=jnp.asarray(r.ts), obs=jnp.asarray(r.obs), mask=jnp.asarray(r.mask),
             scale=jnp.asarray(r.scale), weight=jnp.asarray(r.weight / float(r.mask.sum())),
             rtol=jnp.asarray(float(r.run.solver.rtol)),
-            atol=jnp.asarray(float(r.run.solver.atol)), solver=solver,
+            atol=jnp.asarray(float(r.run.solver.atol)), offset=jnp.asarray(offset),
+            bias=jnp.asarray(bias), solver=solver, timed=bool(offset.any()),
         ))  # fmt: skip
     return Objective(
         terms=tuple(terms),
-        lo=jnp.asarray(np.array([c.lo for c in free])),
+        lo=jnp.asarray(np.array([c.lo if math.isfinite(c.lo) else 0.0 for c in free])),
         hi=jnp.asarray(np.array([c.hi if math.isfinite(c.hi) else 1.0 for c in free])),
-        ref=jnp.asarray(np.array([max(c.start - c.lo, 1e-300) for c in free])),
+        ref=jnp.asarray(
+            np.array([c.scale if c.signed else max(c.start - c.lo, 1e-300) for c in free])
+        ),  # fmt: skip
         delta=jnp.asarray(float(robust_scale)),
         kinds=tuple(resolved_kind(c.transform, c.lo, c.hi) for c in free),
         loss=loss,

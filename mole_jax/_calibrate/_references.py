@@ -7,6 +7,23 @@ is the last one). Each channel has a scale ``s_rc`` (default: the standard devia
 values in the reference), by which its residuals are divided. Open-loop references give
 ``P, F, M`` as inputs, not predictions: those channels are not fitted there (with a
 warning).
+
+**Missing values.** Empty cells and NaN in a channel are missing values: by default
+(``missing = "ignore"``) they are left out of the fit (with a warning that counts them);
+``missing = "error"`` refuses them. Times must all be given.
+
+**Samples on a jump.** Where a tracking run's plan changes segment (and where it ends),
+the planned rate jumps, so the actuator outputs ``P, F, M`` jump too: at a sample within
+`JUMP_ULPS` units in the last place of such a time the model is two-valued (the force just
+before and just after). A log recorded one side, and compared with the other it gives one
+residual large enough to decide the fit; nor can the data say which side they recorded
+(comparing with the nearer side makes the loss two-branched in the gains that set the
+jump, and a fit from afar takes the wrong branch). So ``P, F, M`` at those samples are
+left out (the positions, continuous, stay), and each such sample is listed in
+``PreparedReference.jump_samples`` (``fit.json``: ``jump_samples``). What that costs:
+a derivative gain acts mainly on the rate error, which is large only just after a jump,
+so a log sampled too coarsely to see the transient cannot determine it, and the report
+says so.
 """
 
 import csv
@@ -20,12 +37,17 @@ import numpy as np
 
 from .._config import RunConfig, load_run, read_toml
 from .._errors import ConfigError
-from ._checks import check_positive
+from ._checks import check_choice, check_positive, is_number
 
 #: Channels a reference may hold, in order, and their units.
 CHANNELS = ("x", "y", "theta", "P", "F", "M")
 CHANNEL_UNITS = {"x": "m", "y": "m", "theta": "rad", "P": "N", "F": "N", "M": "N m"}
 _INPUTS = ("P", "F", "M")  # inputs, not predictions, of an open-loop run
+#: How to treat missing values (empty cells, NaN) in a channel.
+MISSING = ("ignore", "error")
+#: A sample within this many units in the last place of a plan jump is "on" it.
+JUMP_ULPS = 4
+_ON_JUMP = "left out: on a plan jump, where the planned rate and so P, F, M jump (two-valued)"
 
 
 def read_reference_csv(path: str | pathlib.Path) -> dict[str, np.ndarray]:
@@ -86,6 +108,15 @@ class Reference:
     - `channels`: restrict the channels used (default: all present).
     - `scales`: per-channel scale ``s_rc`` in channel units (default: the channel's
       standard deviation in the reference).
+    - `missing`: ``"ignore"`` (default: empty cells and NaN are left out, with a
+      warning) or ``"error"``.
+    - `offset`: fit the log's time offset ``delta`` (s): the model at ``t + delta`` (the
+      save times move; at rest before the run starts) is compared with the data at
+      ``t``. True: within one median sample spacing either way; or ``[lower, upper]``
+      (s, lower < 0 < upper). Parameter ``"<name>.offset"``. (Samples on a plan jump are
+      found at the log's own times.)
+    - `bias`: channels whose constant bias ``b_c`` (channel units; data = true + b) is
+      fitted: ``"<name>.bias.<c>"``, unbounded, starting at 0.
     """
 
     config: Any
@@ -94,6 +125,9 @@ class Reference:
     name: str | None = None
     channels: Sequence[str] | None = None
     scales: dict[str, float] | None = None
+    missing: str = "ignore"
+    offset: bool | Sequence[float] = False
+    bias: Sequence[str] = ()
 
 
 @dataclasses.dataclass
@@ -110,6 +144,12 @@ class PreparedReference:
     scale: np.ndarray  # (6,)
     weight: float
     channels: tuple[str, ...]
+    #: Samples on a plan jump whose ``P, F, M`` are left out: ``{"t", "channels",
+    #: "treatment"}`` each.
+    jump_samples: list = dataclasses.field(default_factory=list)
+    #: The fitted time offset's bounds (s), or None; the channels with a fitted bias.
+    offset: tuple[float, float] | None = None
+    bias: tuple[str, ...] = ()
 
 
 def prepare_reference(ref: Reference, i: int, warnings: list[str]) -> PreparedReference:
@@ -119,12 +159,81 @@ def prepare_reference(ref: Reference, i: int, warnings: list[str]) -> PreparedRe
     name = ref.name or default_name
     t = _times(data, where)
     present = _channels(ref.channels, data, run.tracking, where, name, warnings)
-    _check_columns(data, present, t, where)
+    check_choice(f"reference {name}: missing", ref.missing, MISSING)
+    _check_columns(data, present, t, where, ref.missing == "error")
     check_positive(f"reference {name}: weight", ref.weight, finite=True)
     scales = _user_scales(ref.scales, name)
     obs, mask, scale = _stack(data, present, scales, t.size, where)
+    _warn_missing(mask, data, present, name, warnings)
+    listed = _on_jumps(run, t, mask, name, warnings)
+    offset = _offset(ref.offset, t, name)
+    bias = _bias(ref.bias, present, name)
     return PreparedReference(name, run, raw, t, obs, mask, scale, float(ref.weight),
-                             tuple(present))  # fmt: skip
+                             tuple(present), listed, offset, bias)  # fmt: skip
+
+
+def _offset(offset, t: np.ndarray, name: str) -> tuple[float, float] | None:
+    if offset is False or offset is None:
+        return None
+    if offset is True:
+        d = float(np.median(np.diff(t)))
+        return (-d, d)
+    ok = (isinstance(offset, list | tuple) and len(offset) == 2
+          and all(is_number(v) and math.isfinite(v) for v in offset))  # fmt: skip
+    if not ok or not (offset[0] < 0 < offset[1]):
+        raise ConfigError(
+            f"reference {name}: offset must be true, false or [lower, upper] in s with "
+            f"lower < 0 < upper; got {offset!r}"
+        )
+    return (float(offset[0]), float(offset[1]))
+
+
+def _bias(bias, present: list[str], name: str) -> tuple[str, ...]:
+    if isinstance(bias, str) or not all(isinstance(c, str) for c in bias):
+        raise ConfigError(f"reference {name}: bias must be a list of channel names")
+    for c in bias:
+        if c not in present:
+            raise ConfigError(
+                f"reference {name}: bias: {c!r} is not a fitted channel of this reference "
+                f"(fitted: {', '.join(present)})"
+            )
+    return tuple(c for c in CHANNELS if c in bias)
+
+
+def _warn_missing(mask, data, present, name, warnings) -> None:
+    counts = {c: int(np.sum(~np.isfinite(np.asarray(data[c], dtype=float)))) for c in present}
+    counts = {c: k for c, k in counts.items() if k}
+    if counts:
+        what = ", ".join(f"{c}: {k}" for c, k in counts.items())
+        warnings.append(
+            f"reference {name}: missing values (empty cells or NaN) left out of the fit ({what})"
+        )
+
+
+def _on_jumps(run: RunConfig, t: np.ndarray, mask: np.ndarray, name: str,
+              warnings: list[str]) -> list[dict]:  # fmt: skip
+    """Leave out ``P, F, M`` at samples on a plan jump (see the module docstring); their
+    listing."""
+    jumps = run.model.driver.jump_times()
+    if jumps is None:
+        return []
+    jumps = np.asarray(jumps, dtype=float)
+    near = np.abs(t[:, None] - jumps[None, :]) <= JUMP_ULPS * np.spacing(np.abs(jumps))[None, :]
+    listed = []
+    cols = [CHANNELS.index(c) for c in _INPUTS]
+    for i in np.flatnonzero(near.any(axis=1)):
+        used = [c for c, j in zip(_INPUTS, cols, strict=True) if mask[i, j] > 0]
+        if not used:
+            continue
+        mask[i, cols] = 0.0
+        listed.append({"t": float(t[i]), "channels": used, "treatment": _ON_JUMP})
+    if listed:
+        times = ", ".join(f"{e['t']:g}" for e in listed)
+        warnings.append(
+            f"reference {name}: P, F, M at t = {times} s left out: on a plan segment change, "
+            "where the actuator outputs jump (the model has two values there)"
+        )
+    return listed
 
 
 def _run(source: Any, i: int) -> tuple[dict, RunConfig]:
@@ -184,18 +293,27 @@ def _channels(requested, data: dict, tracking: bool, where: str, name: str,
     return present
 
 
-def _check_columns(data: dict, present: list[str], t: np.ndarray, where: str) -> None:
-    """Every used column matches ``t``, is finite; ``t`` is increasing from >= 0."""
+def _check_columns(data: dict, present: list[str], t: np.ndarray, where: str,
+                   strict: bool) -> None:  # fmt: skip
+    """Every used column matches ``t``; ``t`` is finite and increasing from >= 0; the
+    channels are finite where ``strict`` (else NaN is a missing value), never infinite,
+    and each has at least one value."""
     for c in ("t", *present):
         v = np.asarray(data[c], dtype=float)
         if v.shape != t.shape:
             raise ConfigError(f"{where}: column {c} has {v.size} values, t has {t.size}")
-        bad = ~np.isfinite(v)
+        bad = np.isinf(v) if (c != "t" and not strict) else ~np.isfinite(v)
         if bad.any():
             k = int(np.argmax(bad))
-            raise ConfigError(
-                f"{where}: column {c} has NaN or missing values (first at row {k + 1})"
-            )
+            what = "infinite values" if c != "t" and not strict else "NaN or missing values"
+            hint = ""
+            if c == "t":
+                hint = " (times must all be given)"
+            elif strict:
+                hint = " (missing = 'error'; 'ignore' leaves them out)"
+            raise ConfigError(f"{where}: column {c} has {what} (first at row {k + 1}){hint}")
+        if c != "t" and not np.isfinite(v).any():
+            raise ConfigError(f"{where}: column {c} has no values")
     if not np.all(np.diff(t) > 0):
         k = int(np.argmax(~(np.diff(t) > 0)))
         raise ConfigError(
@@ -222,11 +340,13 @@ def _stack(data: dict, present: list[str], scales: dict, n: int, where: str):
         if c not in present:
             continue
         v = np.asarray(data[c], dtype=float)
-        s = float(scales.get(c, np.std(v)))
+        given = np.isfinite(v)
+        s = float(scales.get(c, np.std(v[given])))
         if not s > 0:
             raise ConfigError(
                 f"{where}: column {c} is constant: no default scale; give the reference a "
                 f"scale for {c} or leave the channel out"
             )
-        obs[:, j], mask[:, j], scale[j] = v, 1.0, s
+        # Missing values: 0 in the data (never NaN, which a 0 weight would not cancel).
+        obs[:, j], mask[:, j], scale[j] = np.where(given, v, 0.0), given.astype(float), s
     return obs, mask, scale

@@ -29,6 +29,14 @@ class CalibrationResult:
       (relative standard error and normalised direction), least determined first.
     - `settings`: the options of the fit; `wall_time_s`; `references`: per reference its
       times, data and the model before and after (for `plot_fit`).
+    - `outliers`: samples beyond the outlier threshold (`_outliers`), largest first.
+    - `jump_samples`: samples on a plan jump, whose ``P, F, M`` were left out
+      (`_references`).
+    - `multistart`: with ``starts > 1``, the starts and the distinct optima found
+      (`_multistart`); else None.
+    - `profiles`: profile likelihoods (`_profile`), one per profiled parameter.
+    - `sensor`: fitted time offsets (s) and channel biases (channel units) with their
+      standard errors, by reference (`Reference.offset`, `Reference.bias`).
     """
 
     parameters: dict
@@ -53,6 +61,11 @@ class CalibrationResult:
     settings: dict
     wall_time_s: float
     references: list = dataclasses.field(repr=False, default_factory=list)
+    outliers: list = dataclasses.field(default_factory=list)
+    jump_samples: list = dataclasses.field(default_factory=list)
+    multistart: dict | None = None
+    profiles: list = dataclasses.field(default_factory=list)
+    sensor: dict = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
         """The ``fit.json`` content (JSON-ready: non-finite correlations are None)."""
@@ -76,6 +89,11 @@ class CalibrationResult:
             "identifiability": self.identifiability,
             "settings": self.settings,
             "wall_time_s": self.wall_time_s,
+            "outliers": self.outliers,
+            "jump_samples": self.jump_samples,
+            "multistart": self.multistart,
+            "profiles": self.profiles,
+            "sensor": self.sensor,
             "units": "SI (m, kg, s, N, rad); rms in channel units",
         }
 
@@ -86,10 +104,15 @@ def _finite_or_none(v):
 
 
 def plot_fit(result: CalibrationResult, out: pathlib.Path) -> list[str]:
-    """Write ``fit_<reference>.png`` (per channel: data, before and after; residuals) and
-    ``loss_history.png`` into ``out``; returns the file names."""
+    """Write ``fit_<reference>.png`` (per channel: data, before and after; residuals,
+    outliers circled), ``loss_history.png`` and, if any, ``profiles.png`` into ``out``;
+    returns the file names."""
     plt = pyplot()
-    files = [_plot_reference(plt, ref, out) for ref in result.references]
+    files = [_plot_reference(plt, ref, out, [o for o in result.outliers
+                                             if o["reference"] == ref["name"]])
+             for ref in result.references]  # fmt: skip
+    if result.profiles:
+        files.append(_plot_profiles(plt, result, out))
     fig, a = plt.subplots(figsize=(7, 4), layout="constrained")
     hist = np.asarray(result.loss_history)
     a.semilogy(np.arange(hist.size), hist, "C0.-", ms=3)
@@ -102,7 +125,53 @@ def plot_fit(result: CalibrationResult, out: pathlib.Path) -> list[str]:
     return [*files, "loss_history.png"]
 
 
-def _plot_reference(plt, ref: dict, out: pathlib.Path) -> str:
+def _plot_profiles(plt, result: CalibrationResult, out: pathlib.Path) -> str:
+    """Each profile: chi2 - chi2_min against the parameter, the 95 % threshold, the
+    Gauss-Newton parabola and the interval."""
+    from ._profile import CHI2_95
+
+    n = len(result.profiles)
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False,
+                             layout="constrained")  # fmt: skip
+    for a, pr in zip(axes.ravel(), result.profiles, strict=False):
+        v = np.asarray(pr["values"])
+        d = np.array([np.nan if x is None else x for x in pr["delta_chi2"]])
+        j = result.names.index(pr["parameter"])
+        p, err = float(result.values[j]), result.errors[j]
+        a.plot(v, d, "C0o-", ms=4, label="profile")
+        if err is not None and err > 0:
+            fine = np.geomspace(v.min(), v.max(), 200)
+            a.plot(fine, (np.log(fine / p) / (err / p)) ** 2, "C1--", lw=1,
+                   label="Gauss-Newton")  # fmt: skip
+        a.axhline(CHI2_95, color="0.3", lw=0.8, ls=":", label="95 % (3.84)")
+        lo, hi = pr["interval_95"]
+        a.axvspan(lo if lo is not None else v.min(), hi if hi is not None else v.max(),
+                  color="C0", alpha=0.08)  # fmt: skip
+        a.set_xscale("log")
+        a.set_ylim(0, max(2 * CHI2_95, float(np.nanmax(d)) * 1.05 if np.isfinite(d).any() else 1))
+        a.set_xlabel(f"{pr['parameter']} [{_unit(pr['parameter'])}]")
+        a.set_ylabel("chi2 - chi2_min [-]")
+        a.grid(alpha=0.3, which="both")
+        a.set_title(pr["parameter"] + ("" if pr["bounded"] else "  (not bounded)"), fontsize=10)
+        a.legend(fontsize=7)
+    for a in axes.ravel()[n:]:
+        a.set_visible(False)
+    fig.suptitle("profile likelihoods (shaded: 95 % interval)")
+    fig.savefig(out / "profiles.png", dpi=110)
+    plt.close(fig)
+    return "profiles.png"
+
+
+def _unit(name: str) -> str:
+    from .._config import BY_NAME
+
+    key = BY_NAME.get(name.split("[")[0])
+    return getattr(key, "unit", "") or "-"
+
+
+def _plot_reference(plt, ref: dict, out: pathlib.Path, outliers=()) -> str:
     chans = ref["channels"]
     fig, ax = plt.subplots(len(chans), 2, figsize=(12, 2.6 * len(chans) + 0.6),
                            squeeze=False, layout="constrained")  # fmt: skip
@@ -120,6 +189,11 @@ def _plot_reference(plt, ref: dict, out: pathlib.Path) -> str:
             a.set_title("fit against reference")
         a = ax[i, 1]
         a.plot(t, ref["data"][c] - ref["after"][c], ".", ms=3, color="C0", label="after")
+        bad = [o for o in outliers if o["channel"] == c]
+        if bad:
+            a.plot([o["t"] for o in bad], [o["data_minus_model"] for o in bad], "o", ms=8,
+                   mfc="none", mec="C3", label="outlier")  # fmt: skip
+            a.legend(fontsize=8)
         a.axhline(0.0, color="k", lw=0.8)
         a.set_ylabel(f"data - fit, {c} [{unit}]")
         a.grid(alpha=0.3)

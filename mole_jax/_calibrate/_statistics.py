@@ -38,6 +38,7 @@ class Statistics(NamedTuple):
     directions: list[dict]
     decrement: float
     warnings: list[str]
+    relative: list[float]  # standard deviation of log p (inf where undetermined)
 
 
 def _weights(refs: list[PreparedReference], counts: list[float]):
@@ -69,11 +70,15 @@ def _residual_variance(res, omega, group, n_p: int) -> np.ndarray:
     return sigma2
 
 
-def statistics(jac, res, refs, counts, loss: str, delta: float, p, names) -> Statistics:
-    """Gauss-Newton sandwich covariance in log parameters, and identifiability warnings."""
+def statistics(jac, res, refs, counts, loss: str, delta: float, p, names,
+               signed=None) -> Statistics:  # fmt: skip
+    """Gauss-Newton sandwich covariance in log parameters (in the parameters themselves
+    where ``signed``: sensor offsets and biases), and identifiability warnings."""
     n_p = len(names)
+    signed = np.zeros(n_p, bool) if signed is None else np.asarray(signed, bool)
     a, group, used = _weights(refs, counts)
     jac, res, a, group = jac[used], res[used], a[used], group[used]
+    delta = np.asarray(delta)[used] if np.ndim(delta) else delta
     omega = _irls_weights(res, loss, delta)
     sigma2 = _residual_variance(res, omega, group, n_p)
     h = jac.T @ (jac * (a * omega)[:, None])
@@ -89,36 +94,50 @@ def statistics(jac, res, refs, counts, loss: str, delta: float, p, names) -> Sta
     null = vec[:, ~good]
     undetermined = np.any(np.abs(null) > 1e-6, axis=1) if null.size else np.zeros(n_p, bool)
     sd_log = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    errors = [None if undetermined[j] else float(p[j] * sd_log[j]) for j in range(n_p)]
+    unit = np.where(signed, 1.0, np.abs(p))  # d p / d q
+    errors = [None if undetermined[j] else float(unit[j] * sd_log[j]) for j in range(n_p)]
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sd_log, sd_log)
     corr[~np.isfinite(corr)] = np.nan
     np.fill_diagonal(corr, 1.0)
-    directions = _directions(vec[:, ~good], cov, names)
-    warnings = _warnings(directions, corr, errors, sd_log, names)
-    return Statistics(errors, corr, directions, decrement, warnings)
+    labels = [n if s else f"log({n})" for n, s in zip(names, signed, strict=True)]
+    directions = _directions(vec[:, ~good], cov, labels, names)
+    warnings = _warnings(directions, corr, errors, np.where(signed, 0.0, sd_log), names)
+    relative = [math.inf if undetermined[j] else float(sd_log[j]) for j in range(n_p)]
+    return Statistics(errors, corr, directions, decrement, warnings, relative)
 
 
-def _directions(null: np.ndarray, cov: np.ndarray, names) -> list[dict]:
+def residual_sigma(res: np.ndarray, refs: list[PreparedReference], counts: list[float],
+                   n_p: int) -> np.ndarray:  # fmt: skip
+    """Per flat residual row, its (reference, channel) group's residual standard
+    deviation (as in the covariance; 1 where unused)."""
+    _, group, used = _weights(refs, counts)
+    sigma = np.ones_like(res)
+    var = _residual_variance(res[used], np.ones(int(used.sum())), group[used], n_p)
+    sigma[used] = np.sqrt(np.maximum(var, 1e-300))
+    return sigma
+
+
+def _directions(null: np.ndarray, cov: np.ndarray, labels, names) -> list[dict]:
     """The numerically undetermined directions, then the covariance's eigenvectors
     outside them, least determined first."""
-    directions = [_direction(null[:, j], math.inf, names) for j in range(null.shape[1])]
+    directions = [_direction(null[:, j], math.inf, labels, names) for j in range(null.shape[1])]
     c_lam, c_vec = np.linalg.eigh(cov)
     for j in np.argsort(c_lam)[::-1]:
         if null.size and np.linalg.norm(c_vec[:, j] @ null) > 1e-6:
             continue
-        directions.append(_direction(c_vec[:, j], math.sqrt(max(c_lam[j], 0.0)), names))
+        directions.append(_direction(c_vec[:, j], math.sqrt(max(c_lam[j], 0.0)), labels, names))
     return directions
 
 
-def _direction(v: np.ndarray, sd: float, names) -> dict:
+def _direction(v: np.ndarray, sd: float, labels, names) -> dict:
     v = v / np.linalg.norm(v)
     k = int(np.argmax(np.abs(v)))
     if v[k] < 0:
         v = -v
     order = np.argsort(-np.abs(v))
     dominant = [names[i] for i in order if abs(v[i]) >= 0.3] or [names[order[0]]]
-    terms = " ".join(f"{v[i]:+.3f} log({names[i]})" for i in order if abs(v[i]) >= 0.05)
+    terms = " ".join(f"{v[i]:+.3f} {labels[i]}" for i in order if abs(v[i]) >= 0.05)
     return {
         "relative_std_error": sd if math.isfinite(sd) else None,
         "direction": {n: float(x) for n, x in zip(names, v, strict=True)},
@@ -174,14 +193,15 @@ def bound_warnings(free: list[Component], p: np.ndarray) -> list[str]:
 
 
 def rms(refs: list[PreparedReference], preds) -> dict:
-    """Per reference, per channel: the RMS of model minus data, in channel units."""
+    """Per reference, per channel: the RMS of model minus data over the values used by
+    the fit, in channel units."""
     out = {}
     for r, pred in zip(refs, preds, strict=True):
         pred = np.asarray(pred)
-        out[r.name] = {
-            c: float(
-                np.sqrt(np.mean((pred[:, CHANNELS.index(c)] - r.obs[:, CHANNELS.index(c)]) ** 2))
-            )
-            for c in r.channels
-        }
+        out[r.name] = {}
+        for c in r.channels:
+            j = CHANNELS.index(c)
+            used = r.mask[:, j] > 0
+            diff = pred[used, j] - r.obs[used, j]
+            out[r.name][c] = float(np.sqrt(np.mean(diff**2))) if used.any() else None
     return out

@@ -18,11 +18,14 @@ from ._checks import is_number
 from ._references import Reference
 
 _FIT_KEYS = ("parameters", "optimizer", "steps", "learning_rate", "schedule", "loss",
-             "robust_scale", "transform", "frozen", "bounds", "ftol", "gtol", "patience",
-             "checkpoints")  # fmt: skip
-_REF_KEYS = ("config", "data", "weight", "name", "channels", "scale")
-_INTEGERS = ("steps", "patience", "checkpoints")
-_NUMBERS = ("learning_rate", "robust_scale", "ftol", "gtol")
+             "robust_scale", "robust", "outlier_threshold", "transform", "frozen", "bounds",
+             "starts", "start_spread", "seed", "profile", "profile_points", "ftol", "gtol",
+             "patience", "checkpoints")  # fmt: skip
+_REF_KEYS = ("config", "data", "weight", "name", "channels", "scale", "missing", "offset",
+             "bias")  # fmt: skip
+_INTEGERS = ("steps", "patience", "checkpoints", "starts", "seed", "profile_points")
+_NUMBERS = ("learning_rate", "robust_scale", "ftol", "gtol", "outlier_threshold",
+            "start_spread")  # fmt: skip
 _STRINGS = ("optimizer", "schedule", "loss")
 
 
@@ -88,6 +91,11 @@ def _fit_options(fit) -> dict:
             raise ConfigError(f"fit.{key} must be a string, got {v!r}")
     if "transform" in options and not isinstance(options["transform"], str | dict):
         raise ConfigError("fit.transform must be a string or a table by key")
+    if "robust" in options and not isinstance(options["robust"], bool):
+        raise ConfigError(f"fit.robust must be true or false, got {options['robust']!r}")
+    prof = options.get("profile")
+    if prof is not None and not (isinstance(prof, str) or _is_strings(prof)):
+        raise ConfigError('fit.profile must be "poor", "all", "none" or a list of keys')
     return options
 
 
@@ -113,8 +121,18 @@ def _reference(t, where: str, base: pathlib.Path) -> Reference:
     name = t.get("name")
     if name is not None and not isinstance(name, str):
         raise ConfigError(f"{where}.name must be a string")
+    missing = t.get("missing", "ignore")
+    if not isinstance(missing, str):
+        raise ConfigError(f'{where}.missing must be "ignore" or "error", got {missing!r}')
+    offset = t.get("offset", False)
+    if not (isinstance(offset, bool) or isinstance(offset, list)):
+        raise ConfigError(f"{where}.offset must be true, false or [lower, upper] (s)")
+    bias = t.get("bias", [])
+    if not _is_strings(bias):
+        raise ConfigError(f"{where}.bias must be a list of channel names")
     return Reference(config=None if config is None else base / config, data=base / t["data"],
-                     weight=float(weight), name=name, channels=channels, scales=scale)  # fmt: skip
+                     weight=float(weight), name=name, channels=channels, scales=scale,
+                     missing=missing, offset=offset, bias=bias)  # fmt: skip
 
 
 def _inf(v):

@@ -8,8 +8,12 @@ With lower bound ``lo`` and no upper bound:
   offset, so that ``u`` is dimensionless).
 
 With a finite upper bound ``hi`` (either transform): ``"loglogistic"`` where ``lo > 0``,
-``log p = log lo + (log hi - log lo) sigmoid(u)``; ``"logistic"`` where ``lo = 0``, ``p =
+``log p = log lo + (log hi - log lo) sigmoid(u)``; ``"logistic"`` where ``lo <= 0``, ``p =
 lo + (hi - lo) sigmoid(u)``.
+
+Sensor parameters (a reference's time offset and channel biases, `_parameters`) may have
+either sign: a bias, unbounded, is ``"linear"``, ``p = p_ref u`` with ``p_ref`` its
+channel's scale; an offset, bounded, is ``"logistic"``.
 """
 
 import math
@@ -19,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-#: The transforms a user may ask for (bounded ones follow from the bounds).
+#: The transforms a user may ask for (bounded ones follow from the bounds; ``"linear"``
+#: is the sensor biases').
 TRANSFORMS = ("log", "softplus")
 
 
@@ -42,6 +47,8 @@ def to_natural(u, kinds: Sequence[str], lo, hi, ref):
             out.append(jnp.exp(log_lo + (log_hi - log_lo) * jax.nn.sigmoid(u[j])))
         elif kind == "softplus":
             out.append(lo[j] + ref[j] * jax.nn.softplus(u[j]))
+        elif kind == "linear":
+            out.append(ref[j] * u[j])
         else:
             out.append(lo[j] + jnp.exp(u[j]))
     return jnp.stack(out)
@@ -60,6 +67,8 @@ def from_natural(p: np.ndarray, kinds: Sequence[str], lo, hi, ref) -> np.ndarray
         elif kind == "softplus":
             y = (p[j] - lo[j]) / ref[j]
             u[j] = y + math.log(-math.expm1(-y))
+        elif kind == "linear":
+            u[j] = p[j] / ref[j]
         else:
             u[j] = math.log(p[j] - lo[j])
     return u

@@ -17,14 +17,21 @@ STUDY.toml:
   [fit]
   parameters = ["damping.cx", "control.kp", "control.kd[0]"]  # dotted keys; a list key
                                       # fits every component, "control.kp[1]" one
-  optimizer = "adam"                  # "adam" (default) | "lbfgs"
+  optimizer = "lm"                    # "lm" (default: Levenberg-Marquardt) | "adam" | "lbfgs"
   steps = 500                         # step budget (0: only evaluate the start)
   learning_rate = 0.05                # adam: in log-parameter units; lbfgs: first trial step
   schedule = "cosine"                 # adam: "cosine" | "exponential" | "constant"
   loss = "l2"                         # "l2" | "huber" | "cauchy"
   robust_scale = 0.1                  # huber/cauchy delta, in channel scales
+  robust = false                      # true: Huber loss, delta from the residuals' MAD
+  outlier_threshold = 5.0             # report samples beyond this many robust sd
   transform = "log"                   # "log" | "softplus", or a table by key
   frozen = ["control.kp[2]"]          # held at their configured value
+  starts = 1                          # N > 1: fit from N starting points at once
+  start_spread = 10.0                 # unbounded parameters start within this factor
+  seed = 0                            # of the random starting points
+  profile = "poor"                    # profile likelihoods: "poor" | "all" | "none" | [keys]
+  profile_points = 9                  # grid values per profile
   ftol = 1e-8                         # relative loss change (patience steps in a row)
   gtol = 1e-6                         # max |dL/du| < gtol * L
   patience = 5
@@ -39,11 +46,15 @@ STUDY.toml:
   weight = 1.0
   channels = ["x", "P"]               # optional: use only these columns
   scale = { x = 0.01 }                # optional: channel scales (default: the channel's std)
+  missing = "ignore"                  # empty cells/NaN: "ignore" (left out) | "error"
+  offset = true                       # fit the log's time offset (s; or [lower, upper])
+  bias = ["P"]                        # fit these channels' constant biases
 
 Writes into --out: fit.json (fitted values, standard errors, correlation, losses,
 per-channel RMS before/after, loss history, warnings about parameters the data cannot
-determine), fit_<reference>.png (fit against reference per channel, before and after)
-and loss_history.png.
+determine, outliers, left-out samples, multi-start optima, profile likelihoods),
+fit.html (the report to read), fit_<reference>.png (fit against reference per channel,
+before and after, residuals with outliers circled), profiles.png and loss_history.png.
 """
 
 
@@ -62,6 +73,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from .. import __version__
     from .._calibrate import calibrate, load_study, plot_fit
+    from .._calibrate._report import report_document, write_report
     from .._errors import ConfigError
 
     output = resolve_output(args, "calibrate")
@@ -78,8 +90,10 @@ def run(args) -> int:
         doc["mole_jax_version"] = __version__
         (stage / "fit.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
         files = plot_fit(result, stage)
+        page = write_report(report_document(doc, result), files)
+        (stage / "fit.html").write_text(page)
 
-    print(f"wrote {output.path}/ (fit.json, {', '.join(files)})")
+    print(f"wrote {output.path}/ (fit.json, fit.html, {', '.join(files)})")
     width = max(len(n) for n in result.names)
     for name, value, err in zip(result.names, result.values, result.errors, strict=True):
         e = "undetermined" if err is None else f"+- {err:.3g} ({err / abs(value):.2%})"
@@ -89,6 +103,20 @@ def run(args) -> int:
         f"  loss {result.loss_initial:.4g} -> {result.loss_final:.4g} in {result.steps} steps "
         f"({status}: {result.stop_reason}); {result.wall_time_s:.1f} s wall"
     )
+    for ref, items in result.sensor.items():
+        for what, item in [("offset", items.get("offset")), *items.get("bias", {}).items()]:
+            if item is None:
+                continue
+            label = "time offset" if what == "offset" else f"bias of {what}"
+            e = "undetermined" if item["std_error"] is None else f"+- {item['std_error']:.3g}"
+            print(f"  {ref}: {label} = {item['value']:.6g} {e} {item['unit']}")
+    if result.multistart:
+        ms = result.multistart
+        print(f"  {ms['starts']} starts: {ms['reached_best']} reached the best optimum; "
+              f"{len(ms['optima'])} distinct optima; {ms['failed']} failed")  # fmt: skip
+    for pr in result.profiles:
+        lo, hi = ("open" if v is None else f"{v:.4g}" for v in pr["interval_95"])
+        print(f"  profile {pr['parameter']}: 95 % interval [{lo}, {hi}]")
     for w in result.warnings:
         print(f"  warning: {w}")
     return 0

@@ -1,0 +1,289 @@
+"""Levenberg-Marquardt on a batch of fits at once: the default optimiser.
+
+The loss is a sum of (robust) squares of residuals (`_problem`), so the forward-mode
+Jacobian ``J = d res / d u`` that the statistics need anyway gives a Gauss-Newton model
+of it for free, and one compiled program (residuals and Jacobian, `_problem`) serves the
+fit, the statistics, multi-start fits and profiles. Each iteration is one call of that
+program for every member of the batch (the starting points of a multi-start fit, the
+grid points of a profile; one member for a plain fit).
+
+**Step.** With row weights ``a_k`` (``w_r / N_r``, `_problem`) and IRLS weights
+``omega_k = rho'(r_k) / (2 r_k)`` (1 for ``"l2"``; Huber's and Cauchy's quadratic
+majorisers otherwise, so a step that lowers the model lowers the loss)::
+
+    H = J^T diag(a omega) J,   g = J^T diag(a omega) r      (dL/du = 2 g)
+    (H + lambda D) delta = -g
+
+``D`` is the running maximum of ``diag(H)`` (Moré's scaling: invariant to the units of
+``u``, and an undetermined direction cannot take an unbounded step). The step is accepted
+if the loss decreases; ``lambda`` then shrinks by ``max(1/3, 1 - (2 rho - 1)^3)`` with
+``rho`` the ratio of actual to predicted decrease (Nielsen's rule), and otherwise grows
+by ``nu`` (2, doubling on each rejection in a row). A trial whose run fails (solver
+failure, non-finite state) counts as a rejection.
+
+**Convergence** (`Convergence` options, the same as the other optimisers'): a member has
+converged when, after an accepted step, the Gauss-Newton decrement ``g^T H^+ g / L``
+(the relative decrease a full Gauss-Newton step would still bring) is below ``ftol``, or
+the gradient is below ``gtol L``, or the relative loss change stays below ``ftol`` for
+``patience`` steps; and when no step decreases the loss while the predicted decrease is
+below the loss's noise floor (`NOISE_FLOOR`: adaptive solver steps make the loss rough
+at about 1e-6 relative). Otherwise the step budget ends it.
+"""
+
+import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from .._progress import AbstractProgressMeter
+from ._convergence import NOISE_FLOOR, Convergence
+
+#: Initial ``lambda`` relative to the largest diagonal entry of ``H`` (Nielsen's tau).
+TAU = 1e-3
+#: A member whose ``lambda`` grows past this without an accepted step has stalled.
+LAMBDA_MAX = 1e12
+
+
+def rho_np(res: np.ndarray, loss: str, delta) -> np.ndarray:
+    """The loss of scaled residuals (NumPy twin of `_problem.rho`)."""
+    if loss == "huber":
+        a = np.abs(res)
+        return np.where(a <= delta, res**2, 2 * delta * a - delta**2)
+    if loss == "cauchy":
+        return delta**2 * np.log1p((res / delta) ** 2)
+    return res**2
+
+
+def irls_weights(res: np.ndarray, loss: str, delta) -> np.ndarray:
+    """``omega = rho'(r) / (2 r)``: 1 for ``"l2"``."""
+    if loss == "huber":
+        a = np.abs(res)
+        return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (res / delta) ** 2)
+    return np.ones_like(res)
+
+
+class Evaluation(NamedTuple):
+    """A batch of evaluated points: residuals ``(B, M)``, ``d res / d u`` ``(B, M, P)``,
+    per-reference predictions ``(B, n_r, 6)``, the run's ok flag ``(B,)``, and
+    ``d res / d log p`` (the statistics' Jacobian)."""
+
+    res: np.ndarray
+    jac: np.ndarray
+    preds: list
+    ok: np.ndarray
+    jac_log: np.ndarray
+
+    def select(self, other: "Evaluation", sel: np.ndarray) -> "Evaluation":
+        """Members ``sel`` from ``other``, the rest from this one."""
+
+        def pick(a, b):
+            return np.where(sel.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
+
+        return Evaluation(
+            pick(self.res, other.res), pick(self.jac, other.jac),
+            [pick(a, b) for a, b in zip(self.preds, other.preds, strict=True)],
+            pick(self.ok, other.ok), pick(self.jac_log, other.jac_log),
+        )  # fmt: skip
+
+    def member(self, b: int) -> "Evaluation":
+        """Member ``b`` as a batch of one."""
+        return Evaluation(self.res[b : b + 1], self.jac[b : b + 1],
+                          [p[b : b + 1] for p in self.preds], self.ok[b : b + 1],
+                          self.jac_log[b : b + 1])  # fmt: skip
+
+
+Evaluate = Callable[[np.ndarray], Evaluation]
+
+
+@dataclasses.dataclass(frozen=True)
+class LeastSquares:
+    """The batch's objective: row weights ``a`` (``(M,)`` or ``(B, M)``), the robust loss
+    and its ``delta`` (a scalar or per row), and per member which parameters are held
+    (``(B, P)`` booleans; a profile holds its parameter at each grid value)."""
+
+    weights: np.ndarray
+    loss: str = "l2"
+    delta: float | np.ndarray = 0.1
+    held: np.ndarray | None = None
+
+    def value(self, res: np.ndarray) -> np.ndarray:
+        """``L`` per member."""
+        return np.sum(self.weights * rho_np(res, self.loss, self.delta), axis=-1)
+
+    def model(self, res: np.ndarray, jac: np.ndarray):
+        """``(H, g)`` per member (held parameters' rows and columns removed, as
+        identity rows: their step is 0)."""
+        w = self.weights * irls_weights(res, self.loss, self.delta)
+        h = np.einsum("bmi,bm,bmj->bij", jac, w, jac)
+        g = np.einsum("bmi,bm,bm->bi", jac, w, res)
+        if self.held is not None:
+            held = self.held
+            keep = (~held).astype(float)
+            h = h * keep[:, :, None] * keep[:, None, :]
+            g = g * keep
+            idx = np.arange(h.shape[-1])
+            h[:, idx, idx] += held.astype(float)
+        return h, g
+
+
+class Trace(NamedTuple):
+    """What a batch fit found, per member: the final point and its evaluation, the loss
+    per iteration (the first is the start), the verdicts, reasons and accepted steps;
+    and the program calls made."""
+
+    u: np.ndarray
+    value: np.ndarray
+    evaluation: Evaluation
+    history: list[list[float]]
+    converged: np.ndarray
+    reasons: list[str]
+    steps: np.ndarray
+    iterations: int
+    evaluations: int
+    warnings: list[str]
+
+
+#: Directions of ``H`` whose curvature is below this fraction of the largest are left out
+#: of the Gauss-Newton decrement: the data do not determine them (their relative
+#: standard error is above ~1e4 that of the best determined), and the gradient's noise
+#: (adaptive solver steps) along them would pass for a predicted decrease.
+DECREMENT_RCOND = 1e-8
+
+
+def gn_decrement(h: np.ndarray, g: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """``g^T H^+ g / L`` per member (the relative decrease of a full Gauss-Newton step),
+    over the directions `DECREMENT_RCOND` keeps."""
+    out = np.empty(len(value))
+    for b in range(len(value)):
+        step = np.linalg.lstsq(h[b], g[b], rcond=DECREMENT_RCOND)[0]
+        out[b] = float(g[b] @ step) / max(float(value[b]), 1e-300)
+    return out
+
+
+def _solve(h: np.ndarray, d: np.ndarray, lam: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``(H + lambda diag(D)) delta = -g`` per member."""
+    a = h + lam[:, None, None] * (d[:, :, None] * np.eye(h.shape[-1]))
+    out = np.empty_like(g)
+    for b in range(len(g)):
+        try:
+            out[b] = -np.linalg.solve(a[b], g[b])
+        except np.linalg.LinAlgError:
+            out[b] = -np.linalg.lstsq(a[b], g[b], rcond=None)[0]
+    return out
+
+
+def levenberg_marquardt(
+    evaluate: Evaluate,
+    u0: np.ndarray,
+    objective: LeastSquares,
+    steps: int,
+    rule: Convergence,
+    meter: AbstractProgressMeter,
+    *,
+    label: str = "optimising (Levenberg-Marquardt)",
+    first: Evaluation | None = None,
+    callback: Callable | None = None,
+) -> Trace:
+    """Minimise `objective` from each row of ``u0`` ``(B, P)`` (see the module docstring).
+
+    ``first``: the evaluation at ``u0`` if already made. Members whose run fails at the
+    start are reported (``reasons``) and not stepped. ``callback(k, L, max |dL/du|)``
+    after each iteration (the best member's).
+    """
+    u = np.array(u0, dtype=float, copy=True)
+    n_b = u.shape[0]
+    ev = first if first is not None else evaluate(u)
+    calls = 0 if first is not None else 1
+    value = objective.value(ev.res)
+    ok = ev.ok & np.isfinite(value)
+    h, g = objective.model(ev.res, ev.jac)
+    d = np.maximum(np.diagonal(h, axis1=1, axis2=2), 1e-300)
+    lam = TAU * d.max(axis=1)
+    nu = np.full(n_b, 2.0)
+    active = ok.copy()
+    converged = np.zeros(n_b, bool)
+    reasons = ["step budget" if steps else "steps = 0: evaluated at the start"] * n_b
+    for b in np.flatnonzero(~ok):
+        reasons[b] = "the run fails at the starting values"
+    history = [[float(v)] for v in value]
+    quiet = np.zeros(n_b, int)
+    accepted = np.zeros(n_b, int)
+    warnings: list[str] = []
+    k = 0
+    if steps:
+        meter.init(label, total=steps, unit="steps")
+    try:
+        for k in range(1, steps + 1):
+            if not active.any():
+                k -= 1
+                break
+            delta = _solve(h, d, lam, g)
+            delta[~active] = 0.0
+            # Predicted decrease of the (majorising) Gauss-Newton model.
+            predicted = -(2 * np.einsum("bi,bi->b", g, delta)
+                          + np.einsum("bi,bij,bj->b", delta, h, delta))  # fmt: skip
+            trial = u + delta
+            tev = evaluate(trial)
+            calls += 1
+            tvalue = objective.value(tev.res)
+            tok = tev.ok & np.isfinite(tvalue)
+            better = active & tok & (tvalue < value)
+            for b in range(n_b):
+                if not active[b]:
+                    continue
+                if better[b]:
+                    ratio = (value[b] - tvalue[b]) / max(predicted[b], 1e-300)
+                    lam[b] *= max(1 / 3, 1 - (2 * ratio - 1) ** 3)
+                    nu[b] = 2.0
+                    rel = (value[b] - tvalue[b]) / max(tvalue[b], 1e-300)
+                    quiet[b] = quiet[b] + 1 if rel < rule.ftol else 0
+                    accepted[b] += 1
+                else:
+                    lam[b] *= nu[b]
+                    nu[b] *= 2
+            if better.any():
+                sel = better
+                u[sel] = trial[sel]
+                value[sel] = tvalue[sel]
+                ev = ev.select(tev, sel)
+                h_new, g_new = objective.model(ev.res, ev.jac)
+                h[sel], g[sel] = h_new[sel], g_new[sel]
+                d[sel] = np.maximum(d[sel], np.diagonal(h[sel], axis1=1, axis2=2))
+            decrement = gn_decrement(h, g, value)
+            for b in range(n_b):
+                if not active[b]:
+                    continue
+                history[b].append(float(value[b]))
+                stop = None
+                if better[b]:
+                    if decrement[b] < rule.ftol:
+                        stop = "Gauss-Newton decrement below ftol"
+                    elif np.max(np.abs(2 * g[b])) < rule.gtol * value[b]:
+                        stop = "gradient below gtol"
+                    elif quiet[b] >= rule.patience:
+                        stop = f"relative loss change < ftol for {rule.patience} steps"
+                    if stop is not None:
+                        converged[b] = True
+                elif lam[b] > LAMBDA_MAX * max(d[b].max(), 1e-300):
+                    at_floor = decrement[b] < NOISE_FLOOR
+                    stop = "no step decreases the loss" + (
+                        " (predicted decrease < 1e-6 of the loss: at its noise floor)"
+                        if at_floor
+                        else ""
+                    )
+                    converged[b] = at_floor
+                if stop is not None:
+                    reasons[b] = stop
+                    active[b] = False
+            best = int(np.argmin(np.where(ok, value, np.inf)))
+            meter.step(k, f"loss {value[best]:.4g}")
+            if callback is not None:
+                callback(k, float(value[best]), float(np.max(np.abs(2 * g[best]))))
+    finally:
+        if steps:
+            best = int(np.argmin(np.where(ok, value, np.inf)))
+            meter.close(f"{k} iterations, loss {value[best]:.4g}: {reasons[best]}")
+    return Trace(u, value, ev, history, converged, reasons, accepted, k, calls, warnings)

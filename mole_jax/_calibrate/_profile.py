@@ -1,0 +1,91 @@
+"""Profile likelihood: a confidence interval that need not be symmetric, or bounded.
+
+For a parameter ``theta_j``, the profile is the Gaussian noise model's chi-square
+
+    chi2(theta_j) = min over the other parameters of  sum_k (res_k / sigma_k)^2
+
+along a grid of ``theta_j`` values, where ``res_k`` are the scaled residuals (`_problem`)
+and ``sigma_k`` their (reference, channel) group's residual standard deviation at the
+fit (`_statistics`), held fixed. The 95 % interval is where ``chi2(theta_j) - chi2_min <=
+3.84`` (the chi-square quantile for one degree of freedom), read off the grid by linear
+interpolation; a side where the profile never rises that far within the explored range
+(the bounds, or a factor of 100) is open (``None``): the data do not bound the parameter
+on that side. For a well-determined parameter the profile is the parabola of the
+Gauss-Newton standard error and the interval is ``p exp(+-1.96 sigma_log p)``.
+
+The grid is in ``log p`` around the fit, ``+-3`` Gauss-Newton standard deviations (at
+most a factor 100, inside the bounds; a factor 100 where undetermined): ``points - 1``
+values evenly spaced in ``log p`` and the fit itself. The other parameters start where
+the fit's Gauss-Newton model says they compensate (along a valley, the valley), inside
+their bounds. Every grid point is one member of a batched Levenberg-Marquardt fit with
+the parameter held (`_lm`): one compiled program for the whole profile.
+"""
+
+import math
+
+import numpy as np
+
+#: chi-square quantile (1 degree of freedom) of the 95 % profile interval.
+CHI2_95 = 3.841458820694124
+_MAX_SPAN = math.log(100.0)
+
+
+def grid(p: float, sd_log: float | None, lo: float, hi: float, points: int) -> np.ndarray:
+    """``points`` natural values of a parameter around its fitted value ``p``."""
+    span = _MAX_SPAN if sd_log is None or not math.isfinite(sd_log) else 3 * sd_log
+    span = min(max(span, 1e-9), _MAX_SPAN)
+    log_lo = math.log(lo + 1e-6 * (p - lo)) if lo > 0 else -math.inf
+    log_hi = math.log(hi - 1e-6 * (hi - p)) if math.isfinite(hi) else math.inf
+    a = max(math.log(p) - span, log_lo) if lo > 0 else math.log(p) - span
+    b = min(math.log(p) + span, log_hi)
+    # Evenly spaced in log p over the explored range, with the fit itself among them (a
+    # fit at a bound explores one side only).
+    values = np.exp(np.linspace(a, b, points - 1))
+    return np.sort(np.append(values, p))
+
+
+def interval(values: np.ndarray, delta: np.ndarray, p: float) -> list[float | None]:
+    """The 95 % interval ``[lower, upper]`` from the profile ``delta`` (chi2 - chi2_min)
+        on ``values`` (sorted, containing the fit ``p``), interpolating ``sqrt(delta)``
+    linearly in ``log p``; None on an open side."""
+    ok = np.isfinite(delta)
+    values, delta = values[ok], delta[ok]
+    k = int(np.argmin(np.abs(values - p)))
+    out: list[float | None] = []
+    for side in (-1, 1):
+        found = None
+        idx = range(k, -1, -1) if side < 0 else range(k, len(values))
+        prev = None
+        for i in idx:
+            if prev is not None and delta[i] >= CHI2_95 > delta[prev]:
+                # Between the last point inside and the first outside, linear in log p
+                # for sqrt(delta) (exact for a parabola).
+                a, b = math.sqrt(max(delta[prev], 0.0)), math.sqrt(delta[i])
+                f = (math.sqrt(CHI2_95) - a) / (b - a)
+                found = float(
+                    np.exp(np.log(values[prev]) + f * (np.log(values[i]) - np.log(values[prev])))
+                )
+                break
+            prev = i
+        out.append(found)
+    return out
+
+
+def summarise(name: str, values: np.ndarray, chi2: np.ndarray, ok: np.ndarray, p: float,
+              sd_log: float | None, chi2_fit: float) -> dict:  # fmt: skip
+    """A parameter's profile as reported in ``fit.json`` (``profiles``)."""
+    chi2 = np.where(ok, chi2, np.nan)
+    best = float(np.nanmin(np.append(chi2, chi2_fit)))
+    delta = chi2 - best
+    wald = (None if sd_log is None else
+            [p * math.exp(-1.959964 * sd_log), p * math.exp(1.959964 * sd_log)])  # fmt: skip
+    lo, hi = interval(values, delta, p)
+    return {
+        "parameter": name,
+        "values": [float(v) for v in values],
+        "delta_chi2": [None if not np.isfinite(d) else float(d) for d in delta],
+        "interval_95": [lo, hi],
+        "explored": [float(values.min()), float(values.max())],
+        "gauss_newton_95": wald,
+        "bounded": lo is not None and hi is not None,
+    }

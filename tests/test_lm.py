@@ -1,0 +1,210 @@
+"""The batched Levenberg-Marquardt optimiser, profile intervals, multi-start grouping
+(on problems with known answers, without compiling a solve), and a multi-start fit of
+the model that has two minima."""
+
+import math
+
+import numpy as np
+import pytest
+
+import mole_jax as mj
+from mole_jax._calibrate import _lm, _multistart, _profile
+from mole_jax._calibrate._convergence import Convergence
+from mole_jax._progress import QuietProgressMeter
+
+
+def _rosenbrock(u: np.ndarray) -> _lm.Evaluation:
+    """Residuals ``(10 (y - x^2), 1 - x)``: the minimum 0 at (1, 1) in a curved valley."""
+    x, y = u[:, 0], u[:, 1]
+    res = np.stack([10 * (y - x**2), 1 - x], axis=1)
+    jac = np.zeros((u.shape[0], 2, 2))
+    jac[:, 0, 0], jac[:, 0, 1], jac[:, 1, 0] = -20 * x, 10.0, -1.0
+    return _lm.Evaluation(res, jac, [res[:, None, :]], np.ones(u.shape[0], bool), jac)
+
+
+def test_lm_solves_rosenbrock_from_a_batch_of_starts():
+    starts = np.array([[-1.2, 1.0], [2.0, -1.0], [0.0, 0.0], [-3.0, 4.0]])
+    rule = Convergence(ftol=1e-12, gtol=1e-12)
+    trace = _lm.levenberg_marquardt(_rosenbrock, starts, _lm.LeastSquares(np.ones(2)), 200,
+                                    rule, QuietProgressMeter())  # fmt: skip
+    np.testing.assert_allclose(trace.u, np.ones((4, 2)), atol=1e-6)
+    assert trace.converged.all(), trace.reasons
+    assert trace.steps.max() < 60
+    # Each member's loss never increases (only decreasing steps are accepted).
+    for h in trace.history:
+        assert np.all(np.diff(h) <= 0)
+
+
+def test_lm_holds_parameters_per_member():
+    # Member 0 holds x at 0.5 (the profile's use), member 1 holds nothing: the held
+    # minimum is y = x^2 = 0.25 with x untouched.
+    starts = np.array([[0.5, 3.0], [0.5, 3.0]])
+    held = np.array([[True, False], [False, False]])
+    objective = _lm.LeastSquares(np.ones(2), held=held)
+    trace = _lm.levenberg_marquardt(_rosenbrock, starts, objective, 200, Convergence(),
+                                    QuietProgressMeter())  # fmt: skip
+    assert trace.u[0, 0] == 0.5 and abs(trace.u[0, 1] - 0.25) < 1e-6
+    np.testing.assert_allclose(trace.u[1], [1.0, 1.0], atol=1e-5)
+
+
+def test_lm_steps_back_from_failed_runs():
+    # The run "fails" (ok False) for x > 1.5: trials there are rejected like a loss
+    # increase, and the fit still converges.
+    def failing(u):
+        ev = _rosenbrock(u)
+        return ev._replace(ok=u[:, 0] <= 1.5)
+
+    trace = _lm.levenberg_marquardt(failing, np.array([[1.4, -2.0]]), _lm.LeastSquares(np.ones(2)),
+                                    200, Convergence(), QuietProgressMeter())  # fmt: skip
+    np.testing.assert_allclose(trace.u[0], [1.0, 1.0], atol=1e-5)
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_lm_robust_losses_decrease_and_converge(loss):
+    # Line fit with one gross outlier: the robust fit stays near the clean line.
+    t = np.linspace(0, 1, 21)
+    data = 2 * t + 1
+    data[10] += 50.0
+
+    def line(u):
+        res = u[:, :1] * t + u[:, 1:] - data
+        jac = np.stack([np.broadcast_to(t, res.shape), np.ones_like(res)], axis=2)
+        return _lm.Evaluation(res, jac, [res[:, None]], np.ones(len(u), bool), jac)
+
+    objective = _lm.LeastSquares(np.ones(t.size), loss, 0.5)
+    trace = _lm.levenberg_marquardt(line, np.zeros((1, 2)), objective, 200, Convergence(),
+                                    QuietProgressMeter())  # fmt: skip
+    assert trace.converged[0]
+    np.testing.assert_allclose(trace.u[0], [2.0, 1.0], atol=0.2 if loss == "huber" else 0.02)
+    assert np.all(np.diff(trace.history[0]) <= 0)
+
+
+def test_profile_interval_of_a_parabola_is_the_wald_interval():
+    # delta chi2 = (log p - log p0)^2 / s^2: the 95 % interval is p0 exp(+-1.96 s).
+    p0, s = 3.0, 0.2
+    values = _profile.grid(p0, s, 0.0, math.inf, 41)
+    assert np.any(values == p0) and np.all(np.diff(values) > 0)
+    delta = (np.log(values / p0) / s) ** 2
+    lo, hi = _profile.interval(values, delta, p0)
+    expected = p0 * np.exp(np.array([-1, 1]) * math.sqrt(_profile.CHI2_95) * s)
+    np.testing.assert_allclose([lo, hi], expected, rtol=1e-12)
+    # A profile that never rises past the threshold on one side is open there.
+    lo, hi = _profile.interval(values, np.where(values > p0, 0.5, delta), p0)
+    assert hi is None and lo == pytest.approx(expected[0], rel=1e-12)
+
+
+def test_grid_respects_bounds():
+    values = _profile.grid(99.0, None, 10.0, 100.0, 9)
+    assert values.min() > 10.0 and values.max() < 100.0 and 99.0 in values
+
+
+def test_optima_of_equal_loss_are_told_apart_by_the_gauss_newton_model():
+    values = np.array([1.0, 1.0, 1.0])
+    u = np.array([[0.0], [3.0], [0.01]])
+    h = np.full((3, 1, 1), 10.0)  # a 1 % rise of the loss at |du| = 0.03
+    found = _multistart.optima(values, np.ones(3, bool), np.ones(3, bool), u, ["a"], u, h)
+    assert [o["members"] for o in found] == [[0, 2], [1]]
+
+
+def test_optima_grouping():
+    values = np.array([1.0, 1.0005, 5.0, 5.001, np.inf, 1.0001])
+    ok = np.array([True, True, True, True, False, True])
+    conv = np.array([True, True, True, False, False, True])
+    params = np.arange(12.0).reshape(6, 2)
+    found = _multistart.optima(values, ok, conv, params, ["a", "b"])
+    assert [o["starts"] for o in found] == [3, 2]
+    assert found[0]["members"] == [0, 5, 1] and found[1]["converged"] == 1
+
+
+def test_starting_points_cover_the_bounds():
+    comps = [mj._calibrate._parameters.Component("a", "a", None, 5.0, lo=1.0, hi=100.0),
+             mj._calibrate._parameters.Component("b", "b", None, 2.0)]  # fmt: skip
+    pts = _multistart.starting_points(comps, np.array([5.0, 2.0]), 400, 10.0, seed=1)
+    assert pts[0].tolist() == [5.0, 2.0]
+    a, b = np.log(pts[1:, 0]), np.log(pts[1:, 1])
+    assert a.min() > 0 and a.max() < math.log(100)
+    # log-uniform: the quartiles of log a are near those of U(0, log 100)
+    np.testing.assert_allclose(np.quantile(a, [0.25, 0.75]), [0.25 * 4.605, 0.75 * 4.605], atol=0.4)
+    assert b.min() >= math.log(0.2) - 1e-12 and b.max() <= math.log(20) + 1e-12
+
+
+# --------------------------------------------------------------------------------------
+# A model fit with two minima
+# --------------------------------------------------------------------------------------
+
+PUSH = {"drive": {"thrust": 20.0, "lateral": 0.05, "torque": 0.02, "duration": 4.0},
+        "soil": {"model": "constant", "k1": 10.0, "k2": 5.0}}  # fmt: skip
+
+
+def _push(cx):
+    return {**PUSH, "damping": {"cx": cx, "cy": 10.0, "ctheta": 100.0}}
+
+
+def test_multistart_finds_both_minima():
+    # Two logs of one push that disagree about the axial damping (C_x = 4 and 40 kg/s):
+    # with Cauchy's redescending loss each log's value is a minimum (the other log's
+    # residuals are discounted there). From 6 starts in [1, 200] both are found.
+    refs = []
+    for cx in (4.0, 40.0):
+        run = mj.load_run(_push(cx))
+        ts = np.linspace(0.0, 4.0, 21)[1:]
+        out = mj.outputs(run.model, mj.simulate(run.model, ts, run.solver))
+        data = {"t": ts, "x": np.asarray(out["x"])}
+        refs.append(mj.Reference(_push(10.0), data, name=f"cx{cx:g}", scales={"x": 0.01}))
+    bounds = {"damping.cx": [1.0, 200.0]}
+    r = mj.calibrate(refs, ["damping.cx"], loss="cauchy", robust_scale=0.05, starts=6,
+                     bounds=bounds, progress=False, profile="none")  # fmt: skip
+    ms = r.multistart
+    assert ms["starts"] == 6 and ms["failed"] == 0 and len(ms["optima"]) >= 2
+    found = [o["parameters"]["damping.cx"] for o in ms["optima"]]
+    # Both minima, of equal loss (the two logs are equally weighted), the best two.
+    assert sorted(found[:2]) == pytest.approx([4.0, 40.0], rel=0.01), found
+    assert ms["optima"][1]["loss"] <= ms["optima"][0]["loss"] * (1 + 1e-3)
+    assert sum(o["starts"] for o in ms["optima"]) == 6
+    assert ms["reached_best"] == ms["optima"][0]["starts"] >= 1
+    assert r.values[0] == pytest.approx(ms["optima"][0]["parameters"]["damping.cx"])
+
+
+def test_sensor_time_offset_and_bias_are_recovered():
+    # A push log whose clock runs 0.15 s behind (data at t show the run at t + 0.15 s)
+    # and whose x sensor reads 2 mm high; noise 0.5 % of each channel's spread. Fitting
+    # C_x with the log's offset and x bias recovers all three within 3 standard errors,
+    # and the report names them.
+    truth = _push(10.0)
+    run = mj.load_run(truth)
+    delay, bias = 0.15, 2e-3
+    ts = np.linspace(0.2, 4.0, 39)
+    out = mj.outputs(run.model, mj.simulate(run.model, ts + delay, run.solver))
+    rng = np.random.default_rng(7)
+    data = {"t": ts}
+    for c in ("x", "y", "theta"):
+        clean = np.asarray(out[c])
+        data[c] = clean + 0.005 * np.std(clean) * rng.standard_normal(ts.size)
+    data["x"] = data["x"] + bias
+    ref = mj.Reference(_push(20.0), data, name="log", offset=[-0.5, 0.5], bias=["x"])
+    r = mj.calibrate([ref], ["damping.cx"], progress=False, profile="none")
+    assert r.converged, r.stop_reason
+    assert r.names == ["damping.cx", "log.offset", "log.bias.x"]
+    fitted = dict(zip(r.names, zip(r.values, r.errors, strict=True), strict=True))
+    for name, value in [("damping.cx", 10.0), ("log.offset", delay), ("log.bias.x", bias)]:
+        v, e = fitted[name]
+        assert e is not None and abs(v - value) < 3 * e, (name, v, e, value)
+    assert r.sensor["log"]["offset"]["unit"] == "s"
+    assert r.sensor["log"]["bias"]["x"]["value"] == pytest.approx(fitted["log.bias.x"][0])
+    # Without them the fit is biased: C_x absorbs the delay.
+    plain = mj.calibrate([mj.Reference(_push(20.0), data)], ["damping.cx"], progress=False,
+                         profile="none")  # fmt: skip
+    assert abs(plain.values[0] - 10.0) > 3 * fitted["damping.cx"][1]
+
+
+def test_sensor_options_are_checked():
+    data = {"t": np.linspace(0.2, 4.0, 20), "x": np.linspace(0.0, 1.0, 20)}
+    with pytest.raises(mj.ConfigError, match=r"reference r: bias: 'P' is not a fitted channel"):
+        mj.build_problem([mj.Reference(_push(20.0), data, name="r", bias=["P"])], ["damping.cx"])
+    with pytest.raises(mj.ConfigError, match=r"offset must be true, false or \[lower, upper\]"):
+        mj.build_problem([mj.Reference(_push(20.0), data, name="r", offset=[0.1, 0.2])],
+                         ["damping.cx"])  # fmt: skip
+    problem = mj.build_problem([mj.Reference(_push(20.0), data, name="r", offset=[-0.5, 0.3])],
+                               ["damping.cx"], bounds={"r.offset": [-0.1, 0.2]})  # fmt: skip
+    (offset,) = [c for c in problem.free if c.kind == "offset"]
+    assert (offset.lo, offset.hi, problem.objective.kinds[1]) == (-0.1, 0.2, "logistic")
