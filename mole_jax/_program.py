@@ -132,41 +132,47 @@ class Program:
         return executable
 
     def _exported(self, flat, specs, treedef, static_tree):
-        """The exported program: read from the cache, or traced and written there. None
-        where the cache is off or the program cannot be exported."""
-        folder = _export_dir()
-        if folder is None:
-            return None
-        description = "\n".join(
-            [
-                f"{self.fn.__module__}.{self.fn.__qualname__}",
-                _environment_key(),
-                str(treedef),
-                repr(jax.tree.flatten(static_tree)),
-                repr(specs),
-                repr(sorted(self.compiler_options.items())),
-            ]
-        )
-        key = hashlib.sha256(description.encode()).hexdigest()[:32]
-        path = folder / f"{self.name}-{key}.jaxexport"
-        if path.exists():
-            try:
-                exported = jax.export.deserialize(bytearray(path.read_bytes()))
-                self.loaded += 1
-                return exported
-            except Exception:  # noqa: BLE001 (a damaged file: trace afresh, rewrite it)
-                pass
+        """The exported program (`exported`), keyed by this function and structure."""
+        description = [
+            f"{self.fn.__module__}.{self.fn.__qualname__}",
+            str(treedef),
+            repr(jax.tree.flatten(static_tree)),
+            repr(sorted(self.compiler_options.items())),
+        ]
+        found, loaded = exported(jax.jit(flat), specs, self.name, description)
+        self.loaded += loaded
+        return found
+
+
+def exported(jitted, specs, name: str, description: list[str]):
+    """``jitted`` exported for the arguments ``specs`` (pytrees of
+    ``jax.ShapeDtypeStruct``, shardings included), read from ``<cache>/exported/`` if an
+    earlier process wrote it under the same key, else traced and written there. The key
+    hashes ``description`` (what identifies the function and the structure it closes
+    over), ``specs`` and `_environment_key`. Returns ``(exported, loaded)``; ``(None,
+    False)`` where the cache is off or the program cannot be exported."""
+    folder = _export_dir()
+    if folder is None:
+        return None, False
+    text = "\n".join([*description, _environment_key(), repr(specs)])
+    key = hashlib.sha256(text.encode()).hexdigest()[:32]
+    path = folder / f"{name}-{key}.jaxexport"
+    if path.exists():
         try:
-            exported = jax.export.export(jax.jit(flat))(*specs)
-            data = exported.serialize()
-        except Exception:  # noqa: BLE001 (not exportable, e.g. a host callback)
-            return None
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=path.name, suffix=".tmp")
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            os.replace(tmp, path)
-        except OSError:
-            pass  # a read-only cache: this process still runs what it traced
-        return exported
+            return jax.export.deserialize(bytearray(path.read_bytes())), True
+        except Exception:  # noqa: BLE001 (a damaged file: trace afresh, rewrite it)
+            pass
+    try:
+        found = jax.export.export(jitted)(*specs)
+        data = found.serialize()
+    except Exception:  # noqa: BLE001 (not exportable, e.g. a host callback)
+        return None, False
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=path.name, suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only cache: this process still runs what it traced
+    return found, False

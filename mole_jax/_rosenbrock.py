@@ -20,6 +20,44 @@ methods, not W-methods) and stays differentiable end to end.
 
 Dense output is the cubic Hermite interpolant through ``y0``, ``y1`` and the slopes
 ``f(t0, y0)``, ``f(t1, y1)`` (one extra evaluation per step).
+
+**Rounding in the stage solves, and iterative refinement.** In exact arithmetic a
+Rosenbrock method with the exact Jacobian keeps every linear invariant ``c^T f(y) = 0`` of
+the ODE (``c^T J = 0``, so ``c^T U_i = h gamma c^T (right-hand side) = 0`` stage by stage),
+as Runge-Kutta and multistep methods do. In floating point it holds only as well as the
+stage solves: their rounding is independent row by row and of the size of the large terms
+of each row (``eps |J_ij U_j|``, with ``|J| ~ 1e4`` on a stiff row), amplified by
+``h gamma`` in the invariant's direction, where ``W`` has the eigenvalue ``1/(h gamma)``.
+An ESDIRK never sees this: its Newton iterations solve only for small corrections, and
+its increments are ``h f(Y_i)``, which carry ``f``'s own structure (a component computed as
+a difference of others). On the Test Set's E5 (components spanning 1e-3 .. 1e-22, with
+``y2 - y3 - y4`` conserved and the answer at ``t = 1e13`` determined by it to ~1e-25) the
+plain LU solve let the invariant drift to ~1e-21 during ``t = 1e3 .. 1e5``, ten times the
+final ``y2``: a wrong answer that no error estimate could see, as the drift stayed far
+below ``rtol |y2|`` while it accumulated (``mole_jax.testset``, ``docs/solvers.md``).
+
+`DenseLU` therefore refines each stage solve once by default: ``u += W^-1 (r - W u)`` with
+``W u = u/(h gamma) - J u`` and ``J u`` from the linearisation of the vector field
+(``jax.linearize``, as for the Jacobian), *not* from the matrix ``J``: a residual from the
+matrix has the same row-by-row rounding as the solve and corrects nothing, while the
+linearised ``f`` keeps ``f``'s structure. The cost is one Jacobian-vector product and one
+more solve per stage. For small states (up to 16 components) `DenseLU` then solves by
+products with ``W^-1``, formed once per step from the LU factors: the two triangular solves
+per stage have a fixed cost that dominates a small system's step, and the refinement
+corrects the product's larger rounding. With both, a step on the test set's 2- to
+8-component problems costs less than the plain triangular solves did (``DenseLU``
+docstring, ``benchmarks/RESULTS.md``). On E5 the refinement cuts the final drift 7-90x, to
+~1e-25 .. 7e-23 at the end, and y2, y3 come out right to 0.3-2.8 digits instead of wrong
+(Kvaerno5, Radau: 2.7-3.2). What is left is the rounding of ``f`` itself at the stage
+points, ``h gamma eps |f(Y_i)|`` in the invariant's direction: the stage points of a
+Rosenbrock method lie off the slow manifold, where the stiff components of ``f`` are large
+(on E5 ``|f4(Y_i)| ~ 1e-10`` against ``y2 ~ 1e-10``), and no solve can undo the rounding of
+the ``f`` it is given; a second refinement step gains nothing. An ESDIRK's stage points
+satisfy its implicit equations, so ``f`` is small there. The robot model's
+`SecondOrderBlocks` solve is not refined by default (``SecondOrderBlocks(refine=1)`` to opt
+in): on the Table 2 run, at rtol 1e-4 .. 1e-8, refinement moves the positions by ~1e-13 m
+and any state by at most 6e-8 of its range, with the same steps, and the default path keeps
+its speed.
 """
 
 import abc
@@ -279,24 +317,68 @@ class AbstractLinearSolve(eqx.Module):
     def solve(self, factors, rhs: jax.Array) -> jax.Array:
         raise NotImplementedError
 
+    def refinement_steps(self) -> int:
+        """Iterative-refinement steps per stage solve (see the module docstring)."""
+        return 0
+
 
 class DenseLU(AbstractLinearSolve):
-    """Any 1-D state: LU with partial pivoting of the full ``W`` (LAPACK ``getrf``)."""
+    """Any 1-D state: LU with partial pivoting of the full ``W`` (LAPACK ``getrf``).
+
+    **Arguments:**
+
+    - `refine`: steps of iterative refinement of each stage solve, with the residual from
+      the linearised vector field (module docstring). 1 by default; 0 is the plain solve
+      (one Jacobian-vector product and one solve per stage cheaper), which can return
+      wrong answers on badly scaled problems with conserved quantities, such as the Test
+      Set's E5.
+    - `inverse`: solve by multiplying with ``W^-1``, formed once per step from the LU
+      factors, instead of by two triangular solves per stage. For a small system the
+      triangular solves' fixed cost dominates a step: on the test set's 2- to 8-component
+      problems (Rodas4P2, rtol 1e-6) a refined solve is 2.6-5.2x faster with the inverse,
+      and 1.6-2.1x faster than the unrefined triangular solves (``benchmarks/RESULTS.md``),
+      with the same digits except on E5, where the unrefined solve is wrong. A product
+      with the inverse is less accurate than triangular solves when ``W`` is
+      ill-conditioned; the refinement, whose residual does not use it, corrects that.
+      ``None`` (default): the inverse for states of up to `INVERSE_MAX_SIZE` components
+      when ``refine >= 1``.
+    """
+
+    refine: int = eqx.field(static=True, default=1)
+    inverse: bool | None = eqx.field(static=True, default=None)
+
+    #: Largest state for which ``inverse=None`` forms ``W^-1`` (its cost grows as n^3, the
+    #: triangular solves' as n^2 per stage; the fixed costs are what the inverse saves).
+    INVERSE_MAX_SIZE: ClassVar[int] = 16
+
+    def refinement_steps(self):
+        return self.refine
+
+    def _use_inverse(self, n):
+        if self.inverse is None:
+            return self.refine >= 1 and n <= self.INVERSE_MAX_SIZE
+        return self.inverse
 
     def columns(self, n):
         return n
 
     def factor(self, jac, c):
         n = jac.shape[0]
-        return jsl.lu_factor(c * jnp.eye(n, dtype=jac.dtype) - jac)
+        lu = jsl.lu_factor(c * jnp.eye(n, dtype=jac.dtype) - jac)
+        if self._use_inverse(n):
+            return jsl.lu_solve(lu, jnp.eye(n, dtype=jac.dtype))
+        return lu
 
     def solve(self, factors, rhs):
-        return jsl.lu_solve(factors, rhs)
+        if isinstance(factors, tuple):
+            return jsl.lu_solve(factors, rhs)
+        return _matvec(factors, rhs)
 
 
 def _matvec(m, x):
-    # Elementwise multiply and reduce (fusable) rather than a dot: these matrices are 3x3,
-    # and under vmap a batched dot of tiny matrices is the slower op on the CPU.
+    # Elementwise multiply and reduce (fusable) rather than a dot: these matrices are small
+    # (3x3 blocks, DenseLU's inverse up to 16x16), and under vmap a batched dot of tiny
+    # matrices is the slower op on the CPU.
     return jnp.sum(m * x[..., None, :], axis=-1)
 
 
@@ -341,6 +423,11 @@ class SecondOrderBlocks(AbstractLinearSolve):
     n_q: int = eqx.field(static=True, default=3)
     n_m: int = eqx.field(static=True, default=3)
     n_e: int = eqx.field(static=True, default=2)
+    #: Iterative-refinement steps per stage solve (module docstring); off by default.
+    refine: int = eqx.field(static=True, default=0)
+
+    def refinement_steps(self):
+        return self.refine
 
     def __check_init__(self):
         if self.n_q != 3:
@@ -400,7 +487,8 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
     - `linear_solve`: how ``W u = r`` is solved. The default, `SecondOrderBlocks`, uses
       the structure of `mole_jax.Model`'s 11-component state (a 3x3 system per stage);
-      pass `DenseLU()` to integrate any other ODE.
+      pass `DenseLU()` to integrate any other ODE (its stage solves are refined once,
+      see the module docstring).
     """
 
     linear_solve: AbstractLinearSolve = SecondOrderBlocks()
@@ -444,7 +532,9 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         zero_t = jnp.zeros((), y0.dtype)
         dfdy = jax.vmap(lambda v: f_lin(zero_t, v), out_axes=1)(jnp.eye(k, n, dtype=y0.dtype))
         dfdt = f_lin(jnp.ones((), y0.dtype), jnp.zeros_like(y0))
-        factors = self.linear_solve.factor(dfdy, 1 / (h * float(tab.gamma[0])))
+        c = 1 / (h * float(tab.gamma[0]))
+        factors = self.linear_solve.factor(dfdy, c)
+        refine = self.linear_solve.refinement_steps()
 
         us = []
         fi = f0
@@ -461,7 +551,12 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
                     rhs = rhs + (float(tab.c[i, j]) / h) * us[j]
             if tab.gamma[i] != 0:
                 rhs = rhs + (h * float(tab.gamma[i])) * dfdt
-            us.append(self.linear_solve.solve(factors, rhs))
+            u = self.linear_solve.solve(factors, rhs)
+            for _ in range(refine):
+                # W u = c u - J u with J u from f's linearisation, which keeps f's structure
+                # (the stored matrix would repeat the solve's row-by-row rounding).
+                u = u + self.linear_solve.solve(factors, rhs - (c * u - f_lin(zero_t, u)))
+            us.append(u)
 
         y1 = y0
         y_error = jnp.zeros_like(y0)

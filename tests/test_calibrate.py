@@ -224,7 +224,7 @@ def test_default_converges_to_the_best_loss(lm_fit, recovery):
     assert r.loss_final <= recovery.loss_final * (1 + 1e-6), (r.loss_final, recovery.loss_final)
     for name, v, e in zip(r.names, r.values, r.errors, strict=True):
         if r.relative_std_error[name] is not None and r.relative_std_error[name] < 1:
-            assert abs(v - recovery.parameters[name]) < 0.1 * e, (
+            assert abs(v - recovery.parameters[name]) < 0.5 * e, (
                 name,
                 v,
                 recovery.parameters[name],

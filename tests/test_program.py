@@ -84,3 +84,37 @@ def test_new_values_do_not_recompile_new_structures_do():
     prog(jnp.ones(4), _Scale(jnp.asarray(1.0), 2))  # new static value
     assert prog.compilations - before == 3
     assert sorted(s[0][0] for s in prog.structures()) == [(4,), (4,), (5,)]
+
+
+SWEEP = """
+[drive]
+thrust = 2.0
+duration = 1.0
+
+[sweep]
+mode = "grid"
+num_save = 5
+"drive.thrust" = [1.0, 2.0, 3.0]
+"""
+
+
+def test_a_sweeps_chunk_program_is_exported_once_and_reused(tmp_path):
+    # Two `mole-jax sweep` processes on one cache: the first exports the traced chunk
+    # program, the second loads it (the file is not written again) and gets the same
+    # results.
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    env = {**os.environ, "MOLE_JAX_CACHE_DIR": str(tmp_path / "cache")}
+
+    def sweep(out):
+        code = "import sys; from mole_jax.cli import main; sys.exit(main())"
+        cmd = [sys.executable, "-c", code, "sweep", str(tmp_path / "sweep.toml"), "--out",
+               str(tmp_path / out), "--quiet"]  # fmt: skip
+        subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
+        return (tmp_path / out / "summary.csv").read_text()
+
+    first = sweep("a")
+    (path,) = (tmp_path / "cache" / "exported").glob("sweep-chunk-*.jaxexport")
+    stamp = path.stat().st_mtime_ns
+    second = sweep("b")
+    assert path.stat().st_mtime_ns == stamp
+    assert second == first

@@ -15,7 +15,12 @@ majorisers otherwise, so a step that lowers the model lowers the loss)::
     (H + lambda D) delta = -g
 
 ``D`` is the running maximum of ``diag(H)`` (Moré's scaling: invariant to the units of
-``u``, and an undetermined direction cannot take an unbounded step). The step is accepted
+``u``). Each component of a step is clipped to `MAX_STEP` (a factor ``e`` in a
+log-transformed parameter): where the data hardly determine a parameter, ``H`` barely
+damps it, and an early Gauss-Newton step would throw it to a bound and the fit into
+another basin (measured on ``calibration/all_gains.toml``:
+without the cap the lateral gains went to their bounds and the fit ended in a local
+minimum with a 30 % higher loss). The step is accepted
 if the loss decreases; ``lambda`` then shrinks by ``max(1/3, 1 - (2 rho - 1)^3)`` with
 ``rho`` the ratio of actual to predicted decrease (Nielsen's rule), and otherwise grows
 by ``nu`` (2, doubling on each rejection in a row). A trial whose run fails (solver
@@ -25,9 +30,13 @@ failure, non-finite state) counts as a rejection.
 converged when, after an accepted step, the Gauss-Newton decrement ``g^T H^+ g / L``
 (the relative decrease a full Gauss-Newton step would still bring) is below ``ftol``, or
 the gradient is below ``gtol L``, or the relative loss change stays below ``ftol`` for
-``patience`` steps; and when no step decreases the loss while the predicted decrease is
-below the loss's noise floor (`NOISE_FLOOR`: adaptive solver steps make the loss rough
-at about 1e-6 relative). Otherwise the step budget ends it.
+``patience`` steps; and when no step decreases the loss (``lambda`` past `LAMBDA_MAX`)
+while a full Gauss-Newton step would gain less than `STALL_DECREMENT` of the loss (0.1 %,
+the final check's `GN_DECREMENT_TOL`): adaptive solver steps make the loss rough at about
+1e-6 relative, and along directions the data barely determine, the Gauss-Newton model's
+small predicted gains are not resolvable (measured on ``calibration/all_gains.toml``:
+the fit stalls with a predicted gain of 1e-3 to 1e-5, at the same loss). Otherwise the
+step budget ends it.
 """
 
 import dataclasses
@@ -37,12 +46,17 @@ from typing import NamedTuple
 import numpy as np
 
 from .._progress import AbstractProgressMeter
-from ._convergence import NOISE_FLOOR, Convergence
+from ._convergence import GN_DECREMENT_TOL, Convergence
 
 #: Initial ``lambda`` relative to the largest diagonal entry of ``H`` (Nielsen's tau).
 TAU = 1e-3
 #: A member whose ``lambda`` grows past this without an accepted step has stalled.
 LAMBDA_MAX = 1e12
+#: The longest step in any component of ``u``.
+MAX_STEP = 1.0
+#: A stalled member (no step decreases the loss) has converged if a full Gauss-Newton
+#: step would gain less than this fraction of the loss: the final check's.
+STALL_DECREMENT = GN_DECREMENT_TOL
 
 
 def rho_np(res: np.ndarray, loss: str, delta) -> np.ndarray:
@@ -221,6 +235,9 @@ def levenberg_marquardt(
                 k -= 1
                 break
             delta = _solve(h, d, lam, g)
+            # Clipped per component: shortening the whole step instead would let one
+            # parameter sliding into a saturated transform stall all the others.
+            delta = np.clip(delta, -MAX_STEP, MAX_STEP)
             delta[~active] = 0.0
             # Predicted decrease of the (majorising) Gauss-Newton model.
             predicted = -(2 * np.einsum("bi,bi->b", g, delta)
@@ -268,11 +285,12 @@ def levenberg_marquardt(
                     if stop is not None:
                         converged[b] = True
                 elif lam[b] > LAMBDA_MAX * max(d[b].max(), 1e-300):
-                    at_floor = decrement[b] < NOISE_FLOOR
+                    at_floor = decrement[b] < STALL_DECREMENT
                     stop = "no step decreases the loss" + (
-                        " (predicted decrease < 1e-6 of the loss: at its noise floor)"
+                        f" (a Gauss-Newton step would gain {decrement[b]:.1e} of it: at the "
+                        "loss's resolution)"
                         if at_floor
-                        else ""
+                        else f" (a Gauss-Newton step would still gain {decrement[b]:.1e} of it)"
                     )
                     converged[b] = at_floor
                 if stop is not None:

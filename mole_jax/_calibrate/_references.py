@@ -14,7 +14,8 @@ warning).
 
 **Samples on a jump.** Where a tracking run's plan changes segment (and where it ends),
 the planned rate jumps, so the actuator outputs ``P, F, M`` jump too: at a sample within
-`JUMP_ULPS` units in the last place of such a time the model is two-valued (the force just
+`JUMP_TOLERANCE` (relative: a few ulps, or a time printed to 9 significant digits) of
+such a time the model is two-valued (the force just
 before and just after). A log recorded one side, and compared with the other it gives one
 residual large enough to decide the fit; nor can the data say which side they recorded
 (comparing with the nearer side makes the loss two-branched in the gains that set the
@@ -45,8 +46,10 @@ CHANNEL_UNITS = {"x": "m", "y": "m", "theta": "rad", "P": "N", "F": "N", "M": "N
 _INPUTS = ("P", "F", "M")  # inputs, not predictions, of an open-loop run
 #: How to treat missing values (empty cells, NaN) in a channel.
 MISSING = ("ignore", "error")
-#: A sample within this many units in the last place of a plan jump is "on" it.
-JUMP_ULPS = 4
+#: A sample within this relative distance of a plan jump is "on" it (``|t - J| <=
+#: JUMP_TOLERANCE max(|J|, 1 s)``): a few ulps, or the rounding of a log's timestamps
+#: printed to 9 significant digits, far below any sampling interval.
+JUMP_TOLERANCE = 1e-9
 _ON_JUMP = "left out: on a plan jump, where the planned rate and so P, F, M jump (two-valued)"
 
 
@@ -218,7 +221,8 @@ def _on_jumps(run: RunConfig, t: np.ndarray, mask: np.ndarray, name: str,
     if jumps is None:
         return []
     jumps = np.asarray(jumps, dtype=float)
-    near = np.abs(t[:, None] - jumps[None, :]) <= JUMP_ULPS * np.spacing(np.abs(jumps))[None, :]
+    tolerance = JUMP_TOLERANCE * np.maximum(np.abs(jumps), 1.0)
+    near = np.abs(t[:, None] - jumps[None, :]) <= tolerance[None, :]
     listed = []
     cols = [CHANNELS.index(c) for c in _INPUTS]
     for i in np.flatnonzero(near.any(axis=1)):

@@ -32,6 +32,7 @@ import jax
 import numpy as np
 
 from .._outputs import outputs
+from .._program import exported
 from .._progress import AbstractProgressMeter
 from .._simulate import SolverConfig, solve
 
@@ -184,6 +185,15 @@ class ChunkRunner:
         self._rtol = np.asarray(members.rtol, dtype=float)
         self._atol = np.asarray(members.atol, dtype=float)
         self.memory: dict = {}
+        self.loaded = False  # whether the traced program came from an earlier process
+
+    def _description(self) -> list[str]:
+        """What identifies the chunk program beyond its arguments' shapes: the model's
+        static parts (values included), the solver and the loop."""
+        s = self.sweep.members.solver
+        static = eqx.partition(self.sweep.members.model, eqx.is_array)[1]
+        return ["mole_jax._sweep._batch.chunk", repr(jax.tree.flatten(static)), repr(s.solver),
+                repr(s.adjoint), str(s.max_steps), self.loop]  # fmt: skip
 
     @property
     def compiled(self) -> bool:
@@ -223,7 +233,20 @@ class ChunkRunner:
                 f"{sw.num_save} saved states each, {len(sw.devices)} device(s), {loops})"
             ):
                 example = self._batch(self._padded(sw.chunks()[0]))
-                compiled = jax.jit(self._fn).lower(example).compile()
+                leaves, treedef = jax.tree.flatten(example)
+                specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
+                         for x in leaves]  # fmt: skip
+
+                def flat(*dyn):  # flat arguments: an export keeps no equinox modules
+                    return self._fn(jax.tree.unflatten(treedef, dyn))
+
+                # The traced chunk program, from an earlier process where it exported it
+                # (`_program.exported`: tracing is ~3 s of a warm sweep's start).
+                found, self.loaded = exported(jax.jit(flat), specs, "sweep-chunk",
+                                              [*self._description(), str(treedef)])  # fmt: skip
+                call = jax.jit(flat if found is None else found.call)
+                compiled = call.lower(*leaves).compile()
+                self._treedef = treedef
                 _COMPILED[self.key] = (compiled, _memory(compiled))
         else:
             with progress.phase("reusing the compiled batched solver"):
@@ -234,7 +257,7 @@ class ChunkRunner:
     def __call__(self, index: np.ndarray) -> ChunkResult:
         """Run the members ``index`` (at most one chunk) and fetch their results."""
         compiled = _COMPILED[self.key][0]
-        out, stats = compiled(self._batch(self._padded(index)))
+        out, stats = compiled(*jax.tree.leaves(self._batch(self._padded(index))))
         k = len(index)
         out, stats = jax.device_get((out, stats))
         steps = np.asarray(stats["num_steps"])[:k]
