@@ -395,6 +395,7 @@ def _study(tmp_path, fit="", ref="", data="data.csv", params=None):
     text = f"[fit]\nparameters = [{keys}]\n"
     text += "" if "optimizer" in fit else 'optimizer = "lbfgs"\n'
     text += "" if "steps" in fit else "steps = 3\n"
+    text += "" if "profile" in fit else 'profile = "none"\n'
     text += fit + "\n"
     text += f'[[reference]]\nconfig = "run.toml"\ndata = "{data}"\n{ref}\n'
     path = tmp_path / "study.toml"
@@ -413,8 +414,9 @@ def test_load_study(study_dir):
     path = _study(study_dir, fit='[fit.bounds]\n"damping.cx" = [1.0, "inf"]')
     study = mj.load_study(path)
     assert isinstance(study, mj.Study) and study.path == path
+    bounds = {"damping.cx": [1.0, math.inf]}
     assert study.options == {"parameters": FITTED, "optimizer": "lbfgs", "steps": 3,
-                             "bounds": {"damping.cx": [1.0, math.inf]}}  # fmt: skip
+                             "profile": "none", "bounds": bounds}  # fmt: skip
     (ref,) = study.references
     assert ref.config == study_dir / "run.toml" and ref.data == study_dir / "data.csv"
     with pytest.raises(mj.ConfigError, match=r"study.toml: unknown key fit.stepz \(did you"):

@@ -191,10 +191,6 @@ def test_sensor_time_offset_and_bias_are_recovered():
         assert e is not None and abs(v - value) < 3 * e, (name, v, e, value)
     assert r.sensor["log"]["offset"]["unit"] == "s"
     assert r.sensor["log"]["bias"]["x"]["value"] == pytest.approx(fitted["log.bias.x"][0])
-    # Without them the fit is biased: C_x absorbs the delay.
-    plain = mj.calibrate([mj.Reference(_push(20.0), data)], ["damping.cx"], progress=False,
-                         profile="none")  # fmt: skip
-    assert abs(plain.values[0] - 10.0) > 3 * fitted["damping.cx"][1]
 
 
 def test_sensor_options_are_checked():

@@ -165,10 +165,16 @@ def _plot_profiles(plt, result: CalibrationResult, out: pathlib.Path) -> str:
 
 
 def _unit(name: str) -> str:
+    """A component's unit: the key's, or the component's of a list key's units."""
     from .._config import BY_NAME
 
-    key = BY_NAME.get(name.split("[")[0])
-    return getattr(key, "unit", "") or "-"
+    base, _, rest = name.partition("[")
+    unit = getattr(BY_NAME.get(base), "unit", "") or "-"
+    parts = [u.strip() for u in unit.split(",")]
+    if rest and len(parts) > 1:
+        index = int(rest.rstrip("]"))
+        return parts[index] if index < len(parts) else unit
+    return unit
 
 
 def _plot_reference(plt, ref: dict, out: pathlib.Path, outliers=()) -> str:

@@ -2,9 +2,11 @@
 checks one into a `Study`, so that ``calibrate(study.references, **study.options)`` runs
 it.
 
-A study has a ``[fit]`` table (``parameters`` and `calibrate`'s options) and one or more
+A study has a ``[fit]`` table (``parameters`` and `calibrate`'s options), one or more
 ``[[reference]]`` tables (``config``, ``data``, ``weight``, ``name``, ``channels``,
-``scale``; paths relative to the study file). Every error is a one-line `ConfigError`
+``scale``, ``missing``, ``offset``, ``bias``; paths relative to the study file) and an
+optional ``[posterior]`` table (`_posterior.POSTERIOR_OPTIONS`, used with
+``--posterior``). Every error is a one-line `ConfigError`
 naming the file and the key.
 """
 
@@ -15,6 +17,7 @@ import pathlib
 from .._config import read_toml
 from .._errors import ConfigError, check_known
 from ._checks import is_number
+from ._posterior import check_posterior_options
 from ._references import Reference
 
 _FIT_KEYS = ("parameters", "optimizer", "steps", "learning_rate", "schedule", "loss",
@@ -38,6 +41,7 @@ class Study:
     path: pathlib.Path
     references: list[Reference]
     options: dict
+    posterior: dict = dataclasses.field(default_factory=dict)  # checked, defaults filled
 
 
 def load_study(path: str | pathlib.Path) -> Study:
@@ -45,15 +49,19 @@ def load_study(path: str | pathlib.Path) -> Study:
     path = pathlib.Path(path)
     raw = read_toml(path)
     try:
-        check_known(raw, ("fit", "reference"))
+        check_known(raw, ("fit", "reference", "posterior"))
         options = _fit_options(raw.get("fit"))
+        table = raw.get("posterior", {})
+        if not isinstance(table, dict):
+            raise ConfigError("[posterior] must be a table")
+        posterior = check_posterior_options(table)
         tables = raw.get("reference")
         if not isinstance(tables, list) or not tables:
             raise ConfigError("needs at least one [[reference]] table (config, data)")
         refs = [_reference(t, f"reference[{i}]", path.parent) for i, t in enumerate(tables)]
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
-    return Study(path=path, references=refs, options=options)
+    return Study(path=path, references=refs, options=options, posterior=posterior)
 
 
 def _is_strings(value) -> bool:

@@ -50,11 +50,22 @@ STUDY.toml:
   offset = true                       # fit the log's time offset (s; or [lower, upper])
   bias = ["P"]                        # fit these channels' constant biases
 
+  [posterior]                         # with --posterior (needs mole_jax[posterior])
+  chains = 4
+  warmup = 200
+  draws = 400
+  seed = 0
+  noise = { observed = { x = 1e-3 } } # per reference and channel (default: estimated)
+  target_accept = 0.8
+  max_tree_depth = 8
+
 Writes into --out: fit.json (fitted values, standard errors, correlation, losses,
 per-channel RMS before/after, loss history, warnings about parameters the data cannot
 determine, outliers, left-out samples, multi-start optima, profile likelihoods),
 fit.html (the report to read), fit_<reference>.png (fit against reference per channel,
-before and after, residuals with outliers circled), profiles.png and loss_history.png.
+before and after, residuals with outliers circled), profiles.png and loss_history.png;
+with --posterior also posterior.nc (ArviZ InferenceData: NUTS draws, R-hat, ESS,
+divergences) and posterior_corner.png, and the posterior's summary in fit.json.
 """
 
 
@@ -66,6 +77,12 @@ def add_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("study", type=pathlib.Path, metavar="STUDY.toml", help="calibration study")
+    p.add_argument(
+        "--posterior",
+        action="store_true",
+        help="after the fit, sample the posterior by NUTS (the [posterior] table's options; "
+        "needs pip install 'mole_jax[posterior]'); writes posterior.nc",
+    )
     add_output_arguments(p)
     p.set_defaults(func=run)
 
@@ -78,19 +95,28 @@ def run(args) -> int:
 
     output = resolve_output(args, "calibrate")
     study = load_study(args.study)
+    if args.posterior:
+        from .._calibrate._posterior import require_packages
+
+        require_packages()  # before any work
+    meter = False if args.quiet else output.meter
     try:  # calibrate validates everything (data files, keys, bounds) before compiling
-        result = calibrate(
-            study.references, progress=False if args.quiet else output.meter, **study.options
-        )
+        result = calibrate(study.references, progress=meter, **study.options)
     except ConfigError as e:
         raise type(e)(f"{args.study}: {e}") from None
+    posterior = _posterior(study, result, meter) if args.posterior else None
     with output.stage() as stage:
         doc = result.to_json()
         doc["study"] = str(args.study)
         doc["mole_jax_version"] = __version__
-        (stage / "fit.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
         files = plot_fit(result, stage)
-        page = write_report(report_document(doc, result), files)
+        if posterior is not None:
+            doc["posterior"] = posterior.summary()
+            posterior.write(stage / "posterior.nc")
+            posterior.corner_plot(stage / "posterior_corner.png", covariance=_covariance(result))
+            files += ["posterior.nc", "posterior_corner.png"]
+        (stage / "fit.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+        page = write_report(report_document(doc, result), [f for f in files if f.endswith(".png")])
         (stage / "fit.html").write_text(page)
 
     print(f"wrote {output.path}/ (fit.json, fit.html, {', '.join(files)})")
@@ -119,4 +145,38 @@ def run(args) -> int:
         print(f"  profile {pr['parameter']}: 95 % interval [{lo}, {hi}]")
     for w in result.warnings:
         print(f"  warning: {w}")
+    if posterior is not None:
+        s = posterior.summary()
+        wall = sum(v for v in s["wall_time_s"].values() if isinstance(v, int | float))
+        print(f"  posterior: {s['divergences']} divergences, {wall:.1f} s")
+        for name, q in s["parameters"].items():
+            print(f"    {name}: mean {q['mean']:.6g}, sd {q['sd']:.3g}, R-hat {q['rhat']}, "
+                  f"bulk ESS {q['ess_bulk']}")  # fmt: skip
+        for w in s["warnings"]:
+            print(f"  posterior warning: {w}")
     return 0
+
+
+_PROBLEM_OPTIONS = ("loss", "robust_scale", "transform", "bounds", "frozen", "checkpoints")
+
+
+def _posterior(study, result, meter):
+    """NUTS from the fitted values, on the fit's problem (same parameters, bounds,
+    transforms)."""
+    from .._calibrate import build_problem
+    from .._calibrate._posterior import sample_posterior
+
+    options = {k: v for k, v in study.options.items() if k in _PROBLEM_OPTIONS}
+    problem = build_problem(study.references, study.options["parameters"], **options)
+    return sample_posterior(problem, result.values, **study.posterior, progress=meter)
+
+
+def _covariance(result):
+    """The Gauss-Newton covariance in natural units, or None where an error is missing."""
+    import numpy as np
+
+    if any(e is None for e in result.errors):
+        return None
+    errors = np.asarray(result.errors, dtype=float)
+    corr = np.nan_to_num(np.asarray(result.correlation, dtype=float))
+    return np.outer(errors, errors) * corr

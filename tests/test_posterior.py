@@ -1,0 +1,241 @@
+"""Posterior sampling (issue 11, section 5b): NUTS posterior standard deviations against
+the Gauss-Newton ones, the prior (with the transform's Jacobian) recovered without data,
+``posterior.nc`` through ArviZ, option errors.
+
+One cheap, well-determined study: an open-loop push of 2 s (20 noisy positions and
+inclinations, Tsit5; ``C_theta = 10`` keeps the rotation non-stiff, ~50 steps a run)
+fitting the damping ``C_x`` (uniform prior on [0, 50] kg/s) and ``C_theta`` (log-uniform
+on [1, 100] kg m^2/s). The sampler compiles once for the data
+runs and once for the prior-only runs.
+"""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mole_jax as mj
+import mole_jax.cli
+from mole_jax._calibrate import _posterior, _statistics, _transforms
+
+pytest.importorskip("blackjax")
+az = pytest.importorskip("arviz")
+
+TRUTH = {
+    "gravity": "moon",
+    "soil": {"model": "constant", "k1": 10.0, "k2": 5.0},
+    "damping": {"cx": 10.0, "cy": 10.0, "ctheta": 10.0},
+    "drive": {"thrust": 20.0, "lateral": 0.05, "torque": 0.02, "duration": 2.0},
+    "solver": {"method": "tsit5"},
+}
+PARAMS = ["damping.cx", "damping.ctheta"]
+BOUNDS = {"damping.cx": [0.0, 50.0], "damping.ctheta": [1.0, 100.0]}
+NOISE = 0.005  # fraction of each channel's standard deviation
+CHAINS, WARMUP, DRAWS = 4, 75, 100
+
+
+@pytest.fixture(scope="module")
+def problem():
+    run = mj.load_run(TRUTH)
+    ts = np.linspace(0.0, run.duration, 21)[1:]
+    out = mj.outputs(run.model, mj.simulate(run.model, ts, run.solver))
+    rng = np.random.default_rng(2026)
+    data = {"t": ts}
+    for c in ("x", "y", "theta"):
+        clean = np.asarray(out[c])
+        data[c] = clean + NOISE * np.std(clean) * rng.standard_normal(ts.size)
+    return mj.build_problem([mj.Reference(TRUTH, data, name="push")], PARAMS, bounds=BOUNDS)
+
+
+@pytest.fixture(scope="module")
+def optimum(problem):
+    """The least-squares optimum by Gauss-Newton steps in log p (the model is nearly
+    linear at this noise level: 4 steps converge), and its Gauss-Newton errors."""
+    p = np.array([10.0, 10.0])
+    for _ in range(4):
+        jac, res, _, ok = problem.jacobian(p)
+        assert ok
+        p = p * np.exp(-np.linalg.lstsq(jac, res, rcond=None)[0])
+    jac, res, _, _ = problem.jacobian(p)
+    stats = _statistics.statistics(jac, res, problem.refs, problem.counts, "l2", 0.1, p,
+                                   problem.names)  # fmt: skip
+    return p, np.array(stats.errors), stats.correlation
+
+
+@pytest.fixture(scope="module")
+def posterior(problem, optimum):
+    return _posterior.sample_posterior(problem, optimum[0], chains=CHAINS, warmup=WARMUP,
+                                       draws=DRAWS, seed=1, progress=False)  # fmt: skip
+
+
+def test_posterior_sd_matches_gauss_newton(posterior, optimum):
+    p_opt, errors, corr = optimum
+    post = posterior
+    assert post.samples.shape == (CHAINS, DRAWS, 2)
+    # Converged chains and enough independent draws: with bulk ESS >= 200 the Monte Carlo
+    # relative error of an sd estimate is about 1/sqrt(2 ESS) <= 5 %, so the 25 % bound
+    # below is 5 of those errors (a failure is a real disagreement, not bad luck).
+    for name in post.names:
+        assert post.rhat[name] < 1.05, post.rhat
+        assert post.ess_bulk[name] >= 200, post.ess_bulk
+    assert post.divergences == 0
+    ratio = post.sd / errors
+    np.testing.assert_allclose(ratio, 1.0, atol=0.25, err_msg=f"posterior/GN sd {ratio}")
+    # The posterior mean sits at the optimum within a few Monte Carlo errors, and the
+    # correlation agrees with the Gauss-Newton one.
+    mc_error = post.sd / np.sqrt(np.array([post.ess_bulk[n] for n in post.names]))
+    assert np.all(np.abs(post.mean - p_opt) < 5 * mc_error), (post.mean, p_opt, mc_error)
+    r = np.corrcoef(post.samples.reshape(-1, 2).T)[0, 1]
+    assert abs(r - corr[0, 1]) < 0.15, (r, corr[0, 1])
+    # The noise was estimated (0.5 % of each channel's spread) and is reported.
+    noise = post.noise["push"]
+    assert set(noise) == {"x", "y", "theta"} and all(v["estimated"] for v in noise.values())
+    s = post.summary()
+    assert s["parameters"]["damping.cx"]["q05"] < s["parameters"]["damping.cx"]["q95"]
+    assert json.dumps(s)  # JSON-ready for fit.json
+
+
+def test_prior_is_recovered_without_data(problem, optimum):
+    # No likelihood: the draws must follow the priors in natural units, which holds only
+    # if the density in u includes log |dp/du| (flat in u would pile up at the bounds).
+    post = _posterior.sample_posterior(
+        problem, optimum[0], chains=CHAINS, warmup=WARMUP, draws=250, seed=3, prior_only=True,
+        progress=False,
+    )  # fmt: skip
+    cx, ctheta = post.samples.reshape(-1, 2).T
+    ess = min(post.ess_bulk.values())
+    assert ess > 300, post.ess_bulk
+    tol = 4 * math.sqrt(0.25 / ess)  # four binomial standard errors of a fraction
+    for q in (0.1, 0.5, 0.9):
+        # Uniform on [0, 50] and log-uniform on [1, 100]: the q-quantiles.
+        assert abs(np.mean(cx < 50.0 * q) - q) < tol, (q, np.mean(cx < 50 * q))
+        assert abs(np.mean(ctheta < 100.0**q) - q) < tol, (q, np.mean(ctheta < 100.0**q))
+    assert post.priors["damping.cx"].startswith("uniform on [0, 50]")
+    assert post.priors["damping.ctheta"].startswith("log-uniform on [1, 100]")
+
+
+@pytest.mark.parametrize(
+    "kind,lo,hi,density",
+    [
+        ("logistic", 0.0, 50.0, lambda p: -math.log(50.0)),
+        ("loglogistic", 10.0, 1000.0, lambda p: -math.log(p * math.log(100.0))),
+        ("log", 2.0, math.inf, lambda p: -math.log(p - 2.0)),
+        ("softplus", 2.0, math.inf, lambda p: -math.log(p - 2.0)),
+    ],
+)
+def test_log_prior_in_u_is_prior_times_jacobian(kind, lo, hi, density):
+    args = (jnp.array([lo]), jnp.array([hi if math.isfinite(hi) else 1.0]), jnp.array([3.0]))
+    for u in (-4.0, -0.3, 0.0, 1.7, 6.0):
+        p, dp = jax.jvp(lambda v: _transforms.to_natural(v, (kind,), *args), (jnp.array([u]),),
+                        (jnp.array([1.0]),))  # fmt: skip
+        expected = density(float(p[0])) + math.log(abs(float(dp[0])))
+        got = float(_posterior.log_prior_u(jnp.array([u]), (kind,)))
+        assert got == pytest.approx(expected, rel=1e-9, abs=1e-9), (kind, u)
+
+
+def test_posterior_nc_round_trip(posterior, tmp_path):
+    path = posterior.write(tmp_path / "posterior.nc")
+    assert path.is_file() and sorted(p.name for p in tmp_path.iterdir()) == ["posterior.nc"]
+    idata = az.from_netcdf(path)
+    assert {"posterior", "sample_stats", "unconstrained_posterior"} <= set(idata.groups())
+    for j, name in enumerate(posterior.names):
+        np.testing.assert_array_equal(idata.posterior[name].values, posterior.samples[..., j])
+    assert idata.posterior["damping.cx"].attrs["units"] == "kg/s"
+    stats = idata.sample_stats
+    for key in ("diverging", "acceptance_rate", "step_size", "tree_depth", "lp", "energy"):
+        assert stats[key].shape == (CHAINS, DRAWS), key
+    assert int(stats["diverging"].values.sum()) == posterior.divergences
+    # ArviZ's own diagnostics on what it read agree with those stored.
+    rhat = az.rhat(idata)
+    for name in posterior.names:
+        assert float(rhat[name]) == pytest.approx(posterior.rhat[name], rel=1e-12)
+    attrs = idata.posterior.attrs
+    assert json.loads(attrs["priors"]) == posterior.priors
+    assert json.loads(attrs["noise"])["push"]["x"]["units"] == "m"
+    diag = json.loads(attrs["diagnostics"])
+    assert (
+        diag["divergences"] == posterior.divergences and "rhat" in diag["parameters"]["damping.cx"]
+    )
+    # The corner plot, with the Gauss-Newton ellipses.
+    png = posterior.corner_plot(tmp_path / "corner.png", covariance=np.diag(posterior.sd**2))
+    assert png.stat().st_size > 10_000
+
+
+def test_failed_point_has_minus_inf_and_zero_gradient(problem, optimum):
+    target = _posterior._Target(
+        objective=problem.objective, kappa=(jnp.zeros(6),), weight=jnp.zeros(1),
+        center=jnp.zeros(2), sqrt_cov=jnp.eye(2), prior_only=True,
+    )  # fmt: skip
+    f = jax.value_and_grad(_posterior._guarded(target))
+    value, grad = f(jnp.array([0.5, -1.0]))
+    assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(grad)))
+    value, grad = f(jnp.array([_posterior.U_BOX + 1.0, 0.0]))  # outside the box
+    assert float(value) == -math.inf and np.all(np.asarray(grad) == 0.0)
+
+
+@pytest.mark.parametrize(
+    "options,match",
+    [
+        ({"chain": 4}, r"unknown key posterior\.chain \(did you mean posterior\.chains\?\)"),
+        ({"chains": 0}, r"posterior\.chains must be a positive integer, got 0"),
+        ({"draws": 2.5}, r"posterior\.draws must be a positive integer"),
+        ({"warmup": -1}, r"posterior\.warmup must be a non-negative integer"),
+        ({"seed": True}, r"posterior\.seed must be a non-negative integer"),
+        ({"target_accept": 1.0}, r"posterior\.target_accept must be a number in \(0, 1\)"),
+        ({"max_tree_depth": 20}, r"posterior\.max_tree_depth must be an integer in 1\.\.15"),
+        ({"noise": 0.1}, r"posterior\.noise must be a table"),
+        ({"noise": {"push": {"z": 0.1}}}, r"unknown key posterior\.noise\.push\.z"),
+        ({"noise": {"push": {"x": -1.0}}}, r"posterior\.noise\.push\.x must be a positive"),
+    ],
+)
+def test_option_errors(options, match):
+    with pytest.raises(mj.ConfigError, match=match):
+        _posterior.check_posterior_options(options)
+
+
+def test_defaults_and_problem_level_errors(problem, optimum):
+    assert _posterior.check_posterior_options({}) == _posterior.POSTERIOR_OPTIONS
+    p = optimum[0]
+    with pytest.raises(mj.ConfigError, match=r"posterior\.noise\.pull: no such reference"):
+        _posterior.sample_posterior(problem, p, noise={"pull": {"x": 1e-3}}, progress=False)
+    with pytest.raises(mj.ConfigError, match=r"noise\.push\.P: not a fitted channel"):
+        _posterior.sample_posterior(problem, p, noise={"push": {"P": 1e-3}}, progress=False)
+    unbounded = mj.build_problem([mj.Reference(TRUTH, _data(problem))], PARAMS)
+    with pytest.raises(mj.ConfigError, match=r"prior_only needs finite bounds.*damping\.cx"):
+        _posterior.sample_posterior(unbounded, p, prior_only=True, progress=False)
+
+
+def _data(problem) -> dict:
+    r = problem.refs[0]
+    return {"t": r.ts, **{c: r.obs[:, i] for i, c in enumerate(("x", "y", "theta"))}}
+
+
+def test_warmup_schedule():
+    flags = _posterior.warmup_schedule(300)
+    assert flags.shape == (300, 4) and np.all(flags[:, 0] == 1)
+    slow = np.flatnonzero(flags[:, 1])
+    assert slow[0] == 75 and slow[-1] == 249  # fast 75, slow windows, fast 50
+    ends = np.flatnonzero(flags[:, 2])
+    np.testing.assert_array_equal(np.diff(np.r_[74, ends]), [25, 50, 100])
+    assert np.flatnonzero(flags[:, 3]).tolist() == [299]
+    assert not _posterior.warmup_schedule(10)[:, 1].any()
+
+
+def test_cli_posterior_refuses_a_bad_table_before_any_work(tmp_path, capsys):
+    # A bad [posterior] table is refused (exit 2, one line naming the key), with
+    # --posterior or without, and nothing is written. (The sampler's own path is tested
+    # through the API above; the command runs the same calls.)
+    (tmp_path / "study.toml").write_text(
+        '[fit]\nparameters = ["damping.cx"]\n[posterior]\nchains = 0\n'
+        '[[reference]]\ndata = "missing.csv"\n'
+    )
+    for extra in (["--posterior"], []):
+        out = tmp_path / f"out{len(extra)}"
+        code = mj.cli.main(["calibrate", str(tmp_path / "study.toml"), "--out", str(out),
+                            "--quiet", *extra])  # fmt: skip
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and "posterior.chains" in err and len(err.splitlines()) == 1, err
+        assert not out.exists()
