@@ -65,10 +65,10 @@ def variant_study(folder: pathlib.Path, extra: str) -> pathlib.Path:
 
 def run_cli(study: pathlib.Path, out: pathlib.Path, cache: pathlib.Path, source) -> dict:
     env = dict(os.environ, MOLE_JAX_CACHE_DIR=str(cache))
-    if source:
-        env["PYTHONPATH"] = str(source)
-    cmd = [sys.executable, "-c", "import sys; from mole_jax.cli import main; sys.exit(main())",
-           "calibrate", str(study), "--out", str(out), "--quiet"]  # fmt: skip
+    # The checkout first on the path: ahead of an editable install's import hook.
+    first = f"sys.path.insert(0, {str(source)!r}); " if source else ""
+    code = f"import sys; {first}from mole_jax.cli import main; sys.exit(main())"
+    cmd = [sys.executable, "-c", code, "calibrate", str(study), "--out", str(out), "--quiet"]
     t0 = time.perf_counter()
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -161,7 +161,9 @@ def write_section() -> None:
         "`mole-jax calibrate calibration/joint.toml` (2 references, 7 parameters) as fresh "
         "processes, import included; cold: empty compilation cache; warm: the second process "
         "on the cache the first left. Loss / best: against the lowest loss any variant of "
-        "either table reached.",
+        "either table reached (the earlier code also fitted the forces of the sample on the "
+        "plan's end, which are now left out: its losses are over 3 more residuals). Targets "
+        "(issue 11): cold under 30 s, warm under 10 s.",
         "",
     ]
     docs = [("now", json.loads(now.read_text()))]
