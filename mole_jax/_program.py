@@ -26,6 +26,15 @@ that:
 
 A program that cannot be exported (one that calls back into Python) is traced in every
 process, as a plain ``jax.jit`` would be.
+
+Structures compile concurrently when called from several threads (the calibration runs
+each group of references in its own thread), but **tracing is serialised** (`_TRACING`):
+tracing is Python and holds the interpreter lock anyway, while XLA's compilation releases
+it. Interleaved, two traces both finish late and only then compile; one after the other,
+the first compiles while the second traces. Measured on the 2-core machine, cold, for the
+joint calibration study's two structures (traces 7.5 s and 4.2 s, compiles 11.5 s and
+5.3 s): 30 s interleaved under one lock, about 20 s serialised tracing with concurrent
+compiles.
 """
 
 import functools
@@ -42,6 +51,8 @@ import equinox as eqx
 import jax
 
 _PACKAGES = ("jax", "jaxlib", "diffrax", "equinox", "lineax")
+#: Held while tracing and lowering (not while XLA compiles): see the module docstring.
+_TRACING = threading.Lock()
 
 
 @functools.cache
@@ -90,7 +101,8 @@ class Program:
         self.compilations = 0  # compiles in this process (new structures)
         self.loaded = 0  # of which were exported by an earlier process (no tracing)
         self._compiled: dict[Any, Callable] = {}
-        self._lock = threading.Lock()
+        self._locks: dict[Any, threading.Lock] = {}  # one per structure being compiled
+        self._lock = threading.Lock()  # guards the two dicts
         functools.update_wrapper(self, fn)
 
     def structures(self) -> list[tuple]:
@@ -103,10 +115,13 @@ class Program:
         compiled = self._compiled.get(key)
         if compiled is None:
             with self._lock:
+                lock = self._locks.setdefault(key, threading.Lock())
+            with lock:
                 compiled = self._compiled.get(key)
                 if compiled is None:
                     compiled = self._compile(leaves, static)
-                    self._compiled[key] = compiled
+                    with self._lock:
+                        self._compiled[key] = compiled
         return compiled(*leaves)
 
     def _split(self, args):
@@ -125,9 +140,11 @@ class Program:
             return self.fn(*eqx.combine(jax.tree.unflatten(treedef, dyn_leaves), static_tree))
 
         specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
-        exported = self._exported(flat, specs, treedef, static_tree)
-        call = flat if exported is None else exported.call
-        executable = jax.jit(call).lower(*specs).compile(self.compiler_options or None)
+        with _TRACING:
+            exported = self._exported(flat, specs, treedef, static_tree)
+            call = flat if exported is None else exported.call
+            lowered = jax.jit(call).lower(*specs)
+        executable = lowered.compile(self.compiler_options or None)
         self.compilations += 1
         return executable
 

@@ -54,7 +54,7 @@ def _run(sw, loop="per_device"):
 
 def test_cost_order_equals_given_order():
     given = _prepare(MIXED, order="given")
-    cost = _prepare(MIXED)
+    cost = _prepare(MIXED, order="cost")
     np.testing.assert_array_equal(given.order, np.arange(8))
     # Sorted by expected cost (a permutation, not the given order), chunks cut along it.
     c = expected_cost(cost.members)

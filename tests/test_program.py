@@ -86,6 +86,39 @@ def test_new_values_do_not_recompile_new_structures_do():
     assert sorted(s[0][0] for s in prog.structures()) == [(4,), (4,), (5,)]
 
 
+def test_structures_compiled_from_threads_trace_one_at_a_time():
+    """Two structures first called from two threads: each compiles once and gives its
+    own result, and their tracing never overlaps (`_program._TRACING`), so that one
+    structure's XLA compile runs while the next is traced."""
+    import threading
+    import time
+
+    spans = []
+
+    def slow(x, m):
+        start = time.perf_counter()
+        time.sleep(0.2)  # in tracing only: a Python side effect
+        spans.append((start, time.perf_counter()))
+        return x * m.a + m.n
+
+    prog = Program(slow, "test-threads")
+    out = {}
+
+    def call(n):
+        out[n] = prog(jnp.ones(3), _Scale(jnp.asarray(2.0), n))
+
+    threads = [threading.Thread(target=call, args=(n,)) for n in (1, 2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    np.testing.assert_allclose(out[1], 3.0)
+    np.testing.assert_allclose(out[2], 4.0)
+    assert prog.compilations == 2
+    (a0, a1), (b0, b1) = sorted(spans)[:1] + sorted(spans)[-1:]
+    assert len(spans) == 2 and a1 <= b0  # traced once each, one after the other
+
+
 SWEEP = """
 [drive]
 thrust = 2.0

@@ -71,6 +71,39 @@ def test_streamed_grid_equals_in_memory(grid, tmp_path):
     assert streamed.attrs["lockstep_efficiency"] == grid.attrs["lockstep_efficiency"]
 
 
+def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
+    """The numeric variables' chunks are written without zarr (`_store._RawArray`): each
+    file holds exactly the bytes zarr itself writes for the same rows (a full chunk, the
+    padded edge chunk, an int summary), an all-NaN chunk is not stored, as in zarr, and
+    an array zarr compresses is left to zarr."""
+    import zarr
+
+    from mole_jax._sweep._store import _RawArray
+
+    path = tmp_path / "sweep.zarr"
+    _sweep_of(GRID, store=path)
+    g = zarr.open_group(path, mode="r")
+    twin = zarr.open_group(tmp_path / "twin.zarr", mode="w", zarr_format=3)
+    compared = 0
+    for name in ("x", "num_steps", "final_x", "e_axial"):
+        a = g[name]
+        assert _RawArray.of(path / name, a) is not None, name
+        b = twin.create_array(name, shape=a.shape, chunks=a.chunks, dtype=a.dtype,
+                              fill_value=a.metadata.fill_value, compressors=None)  # fmt: skip
+        b[:] = a[:]
+        for chunk in range(-(-a.shape[0] // a.chunks[0])):  # the last one is an edge chunk
+            key = "/".join(["c", str(chunk), *["0"] * (a.ndim - 1)])
+            ours, theirs = path / name / key, tmp_path / "twin.zarr" / name / key
+            assert ours.exists() == theirs.exists(), (name, key)
+            if ours.exists():
+                assert ours.read_bytes() == theirs.read_bytes(), (name, key)
+                compared += 1
+    assert not (path / "e_axial" / "c").exists()  # open loop: no tracking error, no file
+    assert compared == 3 * 5  # x, num_steps, final_x: 5 chunks each
+    packed = twin.create_array("packed", shape=(4,), chunks=(2,), dtype="float64")
+    assert _RawArray.of(tmp_path / "twin.zarr" / "packed", packed) is None  # zstd: zarr's
+
+
 def test_streamed_zip_and_summary_csv_equal_in_memory(tmp_path):
     mem = _sweep_of(ZIP, mode="zip")
     sw = _sweep.prepare(BASE, ZIP, mode="zip", num_save=NUM_SAVE, chunk_size=CHUNK)

@@ -25,8 +25,8 @@ temporaries of the value-and-gradient 0.1 MB with 64 checkpoints, 0.2 MB by defa
 compilation, not the checkpoints.
 
 The **Jacobian** ``J = d res / d log p`` of the residuals (`evaluation_program`,
-``jax.jacfwd`` through the solve with ``diffrax.ForwardMode``) serves the default
-Levenberg-Marquardt fit (`_lm`, in ``u`` by the chain rule), the statistics
+forward mode through the solve with ``diffrax.ForwardMode``, one JVP per parameter)
+serves the default Levenberg-Marquardt fit (`_lm`, in ``u`` by the chain rule), the statistics
 (`_statistics`), multi-start fits and profiles: it takes a batch of points, and the
 references of one structure are stacked so that one compiled solve serves them.
 
@@ -186,18 +186,33 @@ def _term_evaluation(q, term: Term, signed: tuple[bool, ...]):
     """One reference at a batch of points ``q`` ``(B, P)`` (`natural`): flat residuals
     ``(B, 6n)``, ``d res / d q`` ``(B, 6n, P)`` by forward mode, predictions ``(B, n, 6)``,
     ok ``(B,)``. (In ``q``, not in the optimisers' ``u``: a parameter at a bound of its
-    transform keeps a finite column, which the statistics need.)"""
+    transform keeps a finite column, which the statistics need.)
 
-    def one(q1):
-        def f(q1):
+    Column ``j`` of every member's Jacobian is one JVP of the batched residuals along
+    ``e_j`` in every member at once (members are independent), and the ``P`` columns are
+    a `jax.vmap` over those tangents: ``vmap_j(jvp(vmap_B(residuals)))``. That batches
+    the solver's loops over members before differentiating them, which traces about 20 %
+    faster than the equivalent ``vmap_B(jacfwd(residuals))`` (measured on the joint
+    study: 7.0 s against 8.3 s for the tracking run) and runs as fast: the primal is
+    still solved once per member and the tangents ride on its steps. Residuals and
+    predictions are bit-equal to the other order's, Jacobians equal to rounding (1e-13
+    absolute on that study)."""
+
+    def batched(qb):
+        def one(q1):
             res, pred, ok = term.residuals(natural(q1, signed), diffrax.ForwardMode())
-            flat = res.ravel()
-            return flat, (flat, pred, ok)
+            return res.ravel(), (pred, ok)
 
-        jac, (flat, pred, ok) = jax.jacfwd(f, has_aux=True)(q1)
-        return flat, jac, pred, ok
+        return jax.vmap(one)(qb)
 
-    return jax.vmap(one)(q)
+    n_b, n_p = q.shape
+    basis = jnp.broadcast_to(jnp.eye(n_p, dtype=q.dtype)[:, None, :], (n_p, n_b, n_p))
+
+    def column(tangent):
+        return jax.jvp(batched, (q,), (tangent,), has_aux=True)
+
+    flat, dflat, (pred, ok) = jax.vmap(column, out_axes=(None, 0, None))(basis)
+    return flat, jnp.moveaxis(dflat, 0, -1), pred, ok
 
 
 def _group_evaluation(q, terms: Term, signed: tuple[bool, ...]):
@@ -217,6 +232,14 @@ evaluation_program = Program(
 
 def _stack(terms: Sequence[Term]) -> Term:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *terms)
+
+
+def _size(terms: Term) -> tuple[int, int]:
+    """A proxy for a group's program size (to order the first compiles): its number of
+    array leaves (a tracking controller and plan have more than an open-loop drive), then
+    of elements."""
+    leaves = jax.tree.leaves(terms)
+    return len(leaves), sum(x.size for x in leaves)
 
 
 def _structure(term: Term):
@@ -278,7 +301,10 @@ class CalibrationProblem:
             for i, term in enumerate(self.objective.terms):
                 found.setdefault(_structure(term), []).append(i)
             terms = self.objective.terms
-            self._groups = [(idx, _stack([terms[i] for i in idx])) for idx in found.values()]
+            groups = [(idx, _stack([terms[i] for i in idx])) for idx in found.values()]
+            # The largest program first: its thread traces first and compiles while the
+            # others trace (`_program`: tracing is serialised, compiling is not).
+            self._groups = sorted(groups, key=lambda g: _size(g[1]), reverse=True)
         return self._groups
 
     def evaluate(self, u) -> Evaluation:

@@ -1,4 +1,4 @@
-"""The order a sweep's members run in: by expected solver cost, so a chunk's members cost alike.
+"""The order a sweep's members run in: their own (default), or by expected solver cost.
 
 The members of a chunk step in lockstep (each device's loop runs until its slowest member
 is done), so a chunk costs its slowest member's steps times its size. Sorting members by
@@ -20,6 +20,17 @@ steps grow long. Hence, per member:
 
 - tracking: ``(V_s max|kappa| + 1 / T) / rtol`` (the ``1/T`` term ranks straight plans);
 - open loop: ``log(1 + T / 1 s) / rtol``.
+
+**Why it is not the default** (``order="given"`` is). Measured on the 10,000-member grid of
+``benchmarks/sweep_e2e.py`` (``plan.radius`` 30-300 m x ``plan.speed`` 2-10 mm/s, default
+tolerances): the steps (177-393) depend on the radius in bumps (particular radii need about
+380 steps, their neighbours 220: how the plan's segment changes fall against the saves and
+the controller's transients), which no cheap formula ranks (Spearman 0.53 for the estimate
+above; a pilot solve at ``rtol = 1e-2`` ranks them at 0.13). Lockstep efficiency (member
+steps over what the per-device loops ran): 0.91 in the grid's own order, whose neighbours
+share a radius; 0.60 sorted by the estimate, the same as a random order (0.59); 0.98 for
+an oracle that knew the steps. A grid's neighbours are alike, so its own order is the
+better default; ``"cost"`` stays for member lists with no such order.
 """
 
 import numpy as np

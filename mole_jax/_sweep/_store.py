@@ -15,6 +15,15 @@ flag). zarr writes each chunk file whole (a temporary file renamed over it), and
 is written after the data, so a process killed mid-chunk leaves that chunk unflagged and
 `done_chunks` (hence ``--resume``) runs it again: no chunk is recorded half written.
 
+**Raw chunks.** The numeric variables are stored uncompressed (zarr's ``bytes`` codec,
+little-endian), so a chunk file is the chunk's array bytes and nothing else, and
+`write_chunk` writes those files itself (`_RawArray`: the same key, the same temporary
+file renamed over it, an all-fill chunk not stored), leaving zarr only the two text
+variables. Through zarr's asynchronous pipeline the ~50 variables of a 256-member chunk
+cost about 75 ms of Python each (3 s for 10,000 members, in a thread that competes with
+the solve for the cores); written directly, a few ms. A store whose arrays are encoded
+otherwise (an older template, compressed summaries) is written through zarr as before.
+
 `SweepStore.finish` returns the `xarray.Dataset` the in-memory sweep gives (one
 dimension per swept key for a grid; variables, units and attributes alike), its member
 variables read lazily from the store (rows put back in member order, and reshaped to the
@@ -26,8 +35,11 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import pathlib
+import shutil
 import time
+import uuid
 
 import numpy as np
 
@@ -116,6 +128,7 @@ class SweepStore:
         self._group = group
         self._rows = np.asarray(group["member"][:], dtype=np.int64)
         self._arrays: dict = {}
+        self._raws: dict = {}
         self._loop = None  # the event loop of `write_chunk`'s asynchronous writes
 
     @property
@@ -127,6 +140,12 @@ class SweepStore:
         if name not in self._arrays:
             self._arrays[name] = self._group[name]
         return self._arrays[name]
+
+    def _raw(self, name: str) -> "_RawArray | None":
+        """`_RawArray` of ``name`` where its chunks are raw bytes, else None."""
+        if name not in self._raws:
+            self._raws[name] = _RawArray.of(self.path / name, self._array(name))
+        return self._raws[name]
 
     @property
     def variables(self) -> tuple[str, ...]:
@@ -163,6 +182,10 @@ class SweepStore:
         values = {} if self.summaries_only else dict(result.columns)
         values.update(chunk_summaries(self.sweep, index, result))
         rows = slice(a, b)
+        for k in list(values):
+            raw = self._raw(k)
+            if raw is not None and raw.write(chunk_index, a, values[k]):
+                del values[k]
 
         async def put():
             writes = (self._array(k).async_array.setitem(rows, v) for k, v in values.items())
@@ -252,6 +275,84 @@ class SweepStore:
                 w.writerows([csv_cell(v) for v in row] for row in rows)
 
 
+class _RawArray:
+    """Writes whole chunks of a zarr v3 array stored as raw little-endian bytes (the
+    ``bytes`` codec alone, default ``c/i/j`` keys) without zarr: see the module
+    docstring. Reading stays zarr's."""
+
+    def __init__(self, folder: pathlib.Path, shape, chunks, dtype: np.dtype, fill):
+        self.folder = folder
+        self.shape = tuple(shape)
+        self.chunks = tuple(chunks)
+        self.dtype = dtype
+        self.fill = fill
+        self._folders: set[pathlib.Path] = set()  # made already
+
+    @classmethod
+    def of(cls, folder: pathlib.Path, arr) -> "_RawArray | None":
+        meta = arr.metadata
+        try:
+            from zarr.codecs import BytesCodec
+            from zarr.core.chunk_key_encodings import DefaultChunkKeyEncoding
+
+            codecs = meta.codecs
+            plain = (
+                meta.zarr_format == 3
+                and len(codecs) == 1
+                and isinstance(codecs[0], BytesCodec)
+                and isinstance(meta.chunk_key_encoding, DefaultChunkKeyEncoding)
+                and meta.chunk_key_encoding.separator == "/"
+                and not meta.storage_transformers
+            )
+            dtype = np.dtype(arr.dtype)
+        except (AttributeError, ImportError, TypeError):
+            return None
+        if not plain or dtype.kind not in "fiub" or not folder.is_dir():
+            return None
+        endian = getattr(codecs[0].endian, "value", codecs[0].endian)
+        if dtype.itemsize > 1 and endian != "little":
+            return None
+        fill = np.asarray(meta.fill_value, dtype=dtype)
+        return cls(folder, arr.shape, arr.chunks, dtype.newbyteorder("<"), fill)
+
+    def write(self, chunk: int, start: int, values: np.ndarray) -> bool:
+        """Store ``values`` as rows ``start, start + len(values)`` filling zarr chunk
+        ``chunk`` along the first axis (the rest of the chunk: fill). False (nothing
+        written) where those rows are not that whole chunk."""
+        rows = self.chunks[0]
+        values = np.asarray(values, dtype=self.dtype)
+        n = values.shape[0]
+        whole = self.chunks[1:] == self.shape[1:] and values.shape[1:] == self.shape[1:]
+        last = min(start + rows, self.shape[0]) - start  # rows of this chunk in the array
+        if not whole or start != chunk * rows or n != last:
+            return False
+        block = values
+        if n < rows:  # an edge chunk: stored at the full chunk shape
+            block = np.full(self.chunks, self.fill, dtype=self.dtype)
+            block[:n] = values
+        key = self.folder / "c" / str(chunk)
+        if len(self.shape) > 1:
+            key = key.joinpath(*["0"] * (len(self.shape) - 1))
+        if self.dtype.kind == "f" and np.isnan(self.fill):
+            empty = bool(np.isnan(block).all())
+        else:
+            empty = bool((block == self.fill).all())
+        if empty:  # as zarr: a chunk equal to the fill value is not stored
+            key.unlink(missing_ok=True)
+            return True
+        if key.parent not in self._folders:
+            key.parent.mkdir(parents=True, exist_ok=True)
+            self._folders.add(key.parent)
+        tmp = key.with_name(f"{key.name}.{uuid.uuid4().hex}.partial")
+        try:
+            with open(tmp, "wb") as f:
+                f.write(np.ascontiguousarray(block).data)
+            os.replace(tmp, key)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return True
+
+
 def _read_rows(arr, rows: np.ndarray, rest: tuple = ()) -> np.ndarray:
     """``arr[rows, *rest]`` for any 1-D int ``rows`` (one contiguous read where they are
     a range, as for chunks in member order)."""
@@ -319,6 +420,13 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
     """Write the template of ``sw``'s store at ``path`` (replacing any there)."""
     import zarr
 
+    # Removing an old store's files directly: 0.2 s for a 10,000-member store (3,600
+    # files, 500 MB) where zarr's own clearing (``mode="w"``: one asynchronous delete per
+    # key) took 3.2 s (benchmarks/sweep_e2e.py, warm rows).
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
     group = zarr.open_group(path, mode="w", zarr_format=3)
     rows = _rows(sw)
     c, n = sw.chunk_size, sw.num_save
@@ -358,7 +466,8 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
         array(name, (len(rows), n), "float64", np.nan, ["member", "progress"], attrs, None)
     for name in SUMMARY_UNITS:
         dtype, fill = ("int64", 0) if name == "num_steps" else ("float64", np.nan)
-        array(name, rows.shape, dtype, fill, ["member"], {**variable_attrs(name)})
+        # Uncompressed too, so that `_RawArray` writes them (2 kB a chunk).
+        array(name, rows.shape, dtype, fill, ["member"], {**variable_attrs(name)}, None)
     for name in TEXT_VARIABLES:
         array(name, rows.shape, str, "", ["member"], {**variable_attrs(name)})
     group.create_array(

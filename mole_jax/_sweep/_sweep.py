@@ -179,7 +179,7 @@ def prepare(
     num_save: int | None = None,
     chunk_size: int | None = None,
     devices: Sequence | None = None,
-    order: str = "cost",
+    order: str = "given",
 ) -> Sweep:
     """Validate a sweep and build its batched members (no integration yet).
 
@@ -187,8 +187,9 @@ def prepare(
     configuration dict, a TOML path, or None (Table 2 defaults). Raises `SweepError` /
     `ConfigError` with a one-line message naming the key (and the member, for a bad value).
     ``devices`` default to ``jax.devices()`` (one per core on CPU: see `mole_jax._devices`);
-    ``order`` is ``"cost"`` (members sorted into chunks by expected solver cost) or
-    ``"given"``.
+    ``order`` is ``"given"`` (default: chunks cut along the members' own order) or
+    ``"cost"`` (members sorted into chunks by `expected_cost`; see `mole_jax._sweep._order`
+    for why it is not the default).
     """
     if order not in ORDERS:
         raise SweepError(f"sweep: order must be one of {ORDERS}, got {order!r}")
@@ -246,7 +247,7 @@ def sweep(
     store: str | pathlib.Path | None = None,
     resume: bool = False,
     summaries_only: bool | None = None,
-    order: str = "cost",
+    order: str = "given",
     workers: int | None = None,
     scheduler: str | None = None,
 ):
@@ -271,8 +272,9 @@ def sweep(
       running only the chunks not yet in it (`SweepError` if it was another sweep's).
     - `summaries_only`: per-member variables only, no trajectories (default: the spec's
       ``summaries_only``, False).
-    - `order`: ``"cost"`` (default: members of similar expected cost share a chunk) or
-      ``"given"`` (chunks in member order); results are in member order either way.
+    - `order`: ``"given"`` (default: chunks in member order, where a grid's neighbours,
+      alike in cost, share a chunk) or ``"cost"`` (sorted by an expected cost: see
+      `mole_jax._sweep._order`); results are in member order either way.
     - `workers`, `scheduler`: run the chunks on a local Dask cluster of ``workers``
       processes, or on the running Dask scheduler at ``scheduler`` (needs a ``store``
       every worker can reach, and ``pip install mole_jax[distributed]``).
