@@ -35,6 +35,30 @@ def test_lm_solves_rosenbrock_from_a_batch_of_starts():
         assert np.all(np.diff(h) <= 0)
 
 
+def test_lm_tail_one_member_at_a_time_is_the_same_fit():
+    """With ``single``, members still active late (few: `_lm._few`) are evaluated one by
+    one: the fit is the same, member for member, and the batch is called less often."""
+    starts = np.array([[0.9, 0.8], [1.1, 1.2], [-1.2, 1.0], [-3.0, 4.0], [2.0, -1.0]])
+    rule = Convergence(ftol=1e-12, gtol=1e-12)
+    calls = {"batch": 0, "single": 0}
+
+    def counted(kind):
+        def evaluate(u):
+            calls[kind] += 1
+            assert kind == "batch" or u.shape[0] == 1
+            return _rosenbrock(u)
+
+        return evaluate
+
+    args = (_lm.LeastSquares(np.ones(2)), 200, rule, QuietProgressMeter())
+    plain = _lm.levenberg_marquardt(_rosenbrock, starts, *args)
+    tail = _lm.levenberg_marquardt(counted("batch"), starts, *args, single=counted("single"))
+    np.testing.assert_array_equal(tail.u, plain.u)
+    assert tail.reasons == plain.reasons and tail.history == plain.history
+    assert calls["single"] > 0 and calls["batch"] < plain.evaluations
+    assert plain.steps.min() < plain.steps.max()  # the members do finish apart
+
+
 def test_lm_holds_parameters_per_member():
     # Member 0 holds x at 0.5 (the profile's use), member 1 holds nothing: the held
     # minimum is y = x^2 = 0.25 with x untouched.

@@ -287,8 +287,11 @@ def _profiles(problem, final: Evaluation, u_fit, p_fit, stats, names, points, st
         u_grid = np.stack([_conditional_start(problem, h, q_fit, j, v) for v in values])
         held = np.zeros(u_grid.shape, bool)
         held[:, j] = True
+        # Where the fit compiled the program for one point, the profile's tail uses it.
+        single = problem.evaluate if 1 in problem.batches else None
         trace = levenberg_marquardt(problem.evaluate, u_grid, dataclasses.replace(chi2, held=held),
-                                    steps, rule, meter, label=f"profile of {name}")  # fmt: skip
+                                    steps, rule, meter, label=f"profile of {name}",
+                                    single=single)  # fmt: skip
         ok = trace.evaluation.ok & np.isfinite(trace.value)
         out.append(summarise_profile(name, values, trace.value, ok, float(p_fit[j]), sd, chi2_fit))
     return out

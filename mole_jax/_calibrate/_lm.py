@@ -189,6 +189,27 @@ def _solve(h: np.ndarray, d: np.ndarray, lam: np.ndarray, g: np.ndarray) -> np.n
     return out
 
 
+def _few(active: int, batch: int) -> bool:
+    """Whether ``active`` members of a batch of ``batch`` are cheaper one at a time: on
+    the 2-core machine a batch of 9 costs about 5 calls of one (0.19 s against 0.037 s
+    for the joint calibration study), so up to about half the batch."""
+    return batch > 1 and 0 < active <= batch // 2
+
+
+def _evaluate_members(single: Evaluate, u: np.ndarray, active: np.ndarray,
+                      current: Evaluation) -> Evaluation:  # fmt: skip
+    """`current` with the rows of the ``active`` members replaced by ``single`` at their
+    points ``u`` (the inactive members' ``u`` are the points `current` holds)."""
+    res, jac, jac_log = current.res.copy(), current.jac.copy(), current.jac_log.copy()
+    preds, ok = [p.copy() for p in current.preds], current.ok.copy()
+    for b in np.flatnonzero(active):
+        one = single(u[b : b + 1])
+        res[b], jac[b], jac_log[b], ok[b] = one.res[0], one.jac[0], one.jac_log[0], one.ok[0]
+        for p, q in zip(preds, one.preds, strict=True):
+            p[b] = q[0]
+    return Evaluation(res, jac, preds, ok, jac_log)
+
+
 def levenberg_marquardt(
     evaluate: Evaluate,
     u0: np.ndarray,
@@ -200,12 +221,17 @@ def levenberg_marquardt(
     label: str = "optimising (Levenberg-Marquardt)",
     first: Evaluation | None = None,
     callback: Callable | None = None,
+    single: Evaluate | None = None,
 ) -> Trace:
     """Minimise `objective` from each row of ``u0`` ``(B, P)`` (see the module docstring).
 
     ``first``: the evaluation at ``u0`` if already made. Members whose run fails at the
     start are reported (``reasons``) and not stepped. ``callback(k, L, max |dL/du|)``
-    after each iteration (the best member's).
+    after each iteration (the best member's). ``single``: an `Evaluate` of one point
+    (a batch of one) that is cheap to call, e.g. already compiled: once few members are
+    still active (`_few`), they are evaluated one by one with it, not as the whole batch
+    (the others' trials are their current points, whose evaluation is known). A batch
+    fit ends when its slowest member does, and a profile's last members creep on alone.
     """
     u = np.array(u0, dtype=float, copy=True)
     n_b = u.shape[0]
@@ -243,7 +269,10 @@ def levenberg_marquardt(
             predicted = -(2 * np.einsum("bi,bi->b", g, delta)
                           + np.einsum("bi,bij,bj->b", delta, h, delta))  # fmt: skip
             trial = u + delta
-            tev = evaluate(trial)
+            if single is not None and _few(int(active.sum()), n_b):
+                tev = _evaluate_members(single, trial, active, ev)
+            else:
+                tev = evaluate(trial)
             calls += 1
             tvalue = objective.value(tev.res)
             tok = tev.ok & np.isfinite(tvalue)

@@ -273,6 +273,8 @@ class CalibrationProblem:
     u0: np.ndarray
     warnings: list[str]
     _groups: list | None = dataclasses.field(default=None, repr=False)
+    #: Batch sizes evaluated so far (their programs are compiled in this process).
+    batches: set[int] = dataclasses.field(default_factory=set, repr=False)
 
     @property
     def names(self) -> list[str]:
@@ -346,6 +348,7 @@ class CalibrationProblem:
                     continue
                 res[i], jac[i], preds[i] = out[0][g], out[1][g], out[2][g]
                 ok &= out[3][g].astype(bool)
+        self.batches.add(n_b)
         res_all = np.concatenate(res, axis=1)
         jac_q = np.concatenate(jac, axis=1)
         finite = np.all(np.isfinite(res_all), axis=1) & np.all(np.isfinite(jac_q), axis=(1, 2))
