@@ -246,9 +246,15 @@ def test_outlier_reported_and_robust_fit_ignores_it(reference, lm_fit):
     top = plain.outliers[0]
     assert (top["channel"], top["t"]) == ("x", float(reference["t"][30])), plain.outliers[:3]
     assert abs(top["z"]) > 20 and any("outlier" in w for w in plain.warnings)
+    # z is data minus model: +50 sd injected into the data.
+    assert top["z"] > 0 and top["data_minus_model"] > 0
     robust = mj.calibrate([mj.Reference(START_CONFIG, data)], FITTED, progress=False,
                           profile="none", robust=True)  # fmt: skip
     assert robust.converged and robust.settings["loss"] == "huber"
+    # The history runs through the least-squares fit and the refits: it starts at the
+    # plain fit's start, and the steps count every round.
+    assert robust.loss_history[0] == plain.loss_history[0]
+    assert robust.steps > plain.steps and len(robust.loss_history) > robust.steps
     assert robust.outliers and robust.outliers[0]["t"] == top["t"]
     shift_plain, shift_robust = [], []
     for j, err in enumerate(lm_fit.errors):

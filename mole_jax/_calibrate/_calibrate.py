@@ -127,10 +127,10 @@ def calibrate(
         with meter.phase(f"compiling the residuals and their Jacobian {what}"):
             first = problem.evaluate(u_starts)
         _check_start(bool(first.ok[0]))
-        trace, lsq, rounds = _lm_fits(problem, u_starts, first, lsq, robust, steps, rule, meter,
-                                      callback)  # fmt: skip
+        trace, lsq, rounds, earlier = _lm_fits(problem, u_starts, first, lsq, robust, steps,
+                                               rule, meter, callback)  # fmt: skip
         best = _best(trace) if starts > 1 else 0
-        fit = _lm_fit(trace, best, steps)
+        fit = _lm_fit(trace, best, steps, earlier)
         evaluations = trace.evaluations + 1 + rounds
         start, final = first.member(0), trace.evaluation.member(best)
         lr0 = None
@@ -199,11 +199,13 @@ def calibrate(
 def _lm_fits(problem, u_starts, first, lsq, robust, steps, rule, meter, callback):
     """The Levenberg-Marquardt fit(s); with `robust`, refits with a robust loss whose
     delta follows the residuals' MAD until it settles (`_outliers`). Returns the trace,
-    the objective of the last fit and the extra evaluations of the refits' starts."""
+    the objective of the last fit, the extra evaluations of the refits' starts, and the
+    traces of the rounds before the last (the least-squares fit and earlier refits)."""
     trace = levenberg_marquardt(problem.evaluate, u_starts, lsq, steps, rule, meter,
                                 first=first, callback=callback)  # fmt: skip
     if not robust:
-        return trace, lsq, 0
+        return trace, lsq, 0, []
+    earlier = []
     kind = lsq.loss if lsq.loss in EFFICIENCY_CONSTANT else "huber"
     delta, rounds = None, 0
     for _ in range(4):
@@ -214,10 +216,11 @@ def _lm_fits(problem, u_starts, first, lsq, robust, steps, rule, meter, callback
             break
         delta = new
         lsq = dataclasses.replace(lsq, loss=kind, delta=delta)
+        earlier.append(trace)
         trace = levenberg_marquardt(problem.evaluate, trace.u, lsq, steps, rule, meter,
                                     label="optimising (robust refit)", first=trace.evaluation,
                                     callback=callback)  # fmt: skip
-    return trace, lsq, rounds
+    return trace, lsq, rounds, earlier
 
 
 def _best(trace) -> int:
@@ -386,8 +389,11 @@ def _check_start(good: bool) -> None:
         )
 
 
-def _lm_fit(trace, b: int, steps: int) -> Fit:
-    """Member ``b`` of a Levenberg-Marquardt trace as the optimisers' `Fit`."""
+def _lm_fit(trace, b: int, steps: int, earlier=()) -> Fit:
+    """Member ``b`` of a Levenberg-Marquardt trace as the optimisers' `Fit`. With the
+    ``earlier`` rounds of a robust fit, the history runs through all of them (the
+    least-squares fit, then each refit: the loss function changes where a round starts)
+    and the steps count them all."""
     converged, reason = bool(trace.converged[b]), trace.reasons[b]
     warnings = list(trace.warnings)
     if not converged and steps:
@@ -396,7 +402,9 @@ def _lm_fit(trace, b: int, steps: int) -> Fit:
             "and errors below are at the last step"
         )
     point = Point(trace.u[b], float(trace.value[b]), None)
-    return Fit(point, trace.history[b], converged, reason, len(trace.history[b]) - 1, warnings)
+    history = [v for t in earlier for v in t.history[b]] + list(trace.history[b])
+    taken = sum(len(t.history[b]) - 1 for t in (*earlier, trace))
+    return Fit(point, history, converged, reason, taken, warnings)
 
 
 def _check_extras(optimizer, robust, threshold, starts, spread, seed, profile, points):

@@ -281,7 +281,9 @@ def levenberg_marquardt(
                 if not active[b]:
                     continue
                 if better[b]:
-                    ratio = (value[b] - tvalue[b]) / max(predicted[b], 1e-300)
+                    # Capped at 1 (a decrease beyond the model's: the same 1/3), so that
+                    # a tiny predicted decrease cannot overflow the cube.
+                    ratio = min((value[b] - tvalue[b]) / max(predicted[b], 1e-300), 1.0)
                     lam[b] *= max(1 / 3, 1 - (2 * ratio - 1) ** 3)
                     nu[b] = 2.0
                     rel = (value[b] - tvalue[b]) / max(tvalue[b], 1e-300)

@@ -51,13 +51,15 @@ def find_outliers(res: np.ndarray, preds: list, refs: list[PreparedReference],
                   threshold: float = OUTLIER_THRESHOLD) -> list[dict]:  # fmt: skip
     """Samples whose standardised residual exceeds ``threshold``, largest first:
     reference, time (s), channel, data and model values and their difference (channel
-    units), and the standardised residual ``z`` (model minus data, in robust standard
-    deviations)."""
+    units), and the standardised residual ``z`` (data minus model, in robust standard
+    deviations: the sign of ``data_minus_model``)."""
     sigma = robust_sigma(res, refs)
     found, offset = [], 0
     for r, pred in zip(refs, preds, strict=True):
         n = r.ts.size * 6
-        z = (res[offset : offset + n] / sigma[offset : offset + n]).reshape(r.ts.size, 6)
+        # The residuals are model minus data (`_problem`): z is the other way round, as
+        # a reader of "data 14.4, model 12.1 (+33 sd)" expects.
+        z = (-res[offset : offset + n] / sigma[offset : offset + n]).reshape(r.ts.size, 6)
         pred = np.asarray(pred)
         for i, j in zip(*np.nonzero((np.abs(z) > threshold) & (r.mask > 0)), strict=True):
             c = CHANNELS[j]

@@ -29,7 +29,7 @@ from .._config import BY_NAME, KEYS, Key, soil_model_of
 from .._control import PDTracking
 from .._dynamics import Model
 from .._errors import ConfigError, closest
-from ._references import CHANNELS as _CHANNELS, PreparedReference
+from ._references import CHANNEL_UNITS, CHANNELS as _CHANNELS, PreparedReference
 from ._transforms import TRANSFORMS
 
 
@@ -107,6 +107,20 @@ class Component:
     def signed(self) -> bool:
         """A sensor parameter: either sign, statistics in ``p`` rather than ``log p``."""
         return self.kind != "model"
+
+    @property
+    def unit(self) -> str:
+        """Its unit: the key's (a list key's own component's), s for a time offset, the
+        channel's for a bias; "" where the key has none."""
+        if self.kind == "offset":
+            return "s"
+        if self.kind == "bias":
+            return CHANNEL_UNITS[self.channel]
+        unit = getattr(BY_NAME.get(self.key), "unit", "") or ""
+        parts = [u.strip() for u in unit.split(",")]
+        if self.index is not None and len(parts) > 1 and self.index < len(parts):
+            return parts[self.index]
+        return unit
 
     def matches(self, spec: str) -> bool:
         """Whether the key ``spec`` (``"control.kp"`` or ``"control.kp[1]"``) names it."""

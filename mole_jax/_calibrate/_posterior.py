@@ -412,13 +412,6 @@ def _describe_prior(c, unit: str) -> str:
     )
 
 
-def _unit(name_key: str) -> str:
-    from .._config import BY_NAME
-
-    key = BY_NAME.get(name_key)
-    return key.unit if key is not None else ""
-
-
 def _noise(problem: CalibrationProblem, res: np.ndarray, given: dict | None):
     """Per reference: ``sigma`` (6,) in channel units (1 where unused), and which
     channels were estimated. ``res`` is the flat scaled residual at ``p_start``."""
@@ -767,7 +760,7 @@ def sample_posterior(
             f"prior_only needs finite bounds for every parameter (an improper prior cannot "
             f"be sampled); unbounded: {', '.join(unbounded)}"
         )
-    units = [_unit(c.key) for c in free]
+    units = [c.unit for c in free]
     priors = {c.name: _describe_prior(c, u) for c, u in zip(free, units, strict=True)}
     weights = {r.name: (0.0 if prior_only else float(r.weight)) for r in problem.refs}
 
@@ -914,8 +907,9 @@ def _warnings(names, rhat, ess_b, ess_t, divergences, hits, chains, draws, depth
         low = min(ess_b[nm], ess_t[nm])
         if not low >= ESS_PER_CHAIN_WARN * chains:
             out.append(f"{nm}: effective sample size {low:.0f} (bulk {ess_b[nm]:.0f}, tail "
-                       f"{ess_t[nm]:.0f}) < {ESS_PER_CHAIN_WARN} per chain: quantiles are "
-                       "rough; run more draws")  # fmt: skip
+                       f"{ess_t[nm]:.0f}) < {ESS_PER_CHAIN_WARN * chains} ({ESS_PER_CHAIN_WARN} "
+                       f"per chain, {chains} chains): quantiles are rough; run more "
+                       "draws")  # fmt: skip
         if reach[j] > U_BOX - 1.0:
             out.append(f"{nm}: draws reach the sampler's box |u - u_start| = {U_BOX:g}: the "
                        "data and prior do not confine it (an improper prior?)")  # fmt: skip

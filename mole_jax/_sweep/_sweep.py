@@ -26,9 +26,11 @@ narrow peak (``F_over_P`` spikes where the plan changes segment) is caught only 
 import concurrent.futures
 import copy
 import dataclasses
+import importlib
 import math
 import pathlib
 import resource
+import threading
 import time
 from collections.abc import Sequence
 
@@ -356,6 +358,10 @@ def _run(sw: Sweep, progress: AbstractProgressMeter, sink):
         runner.compile(progress)
     t_compile = time.perf_counter() - t_compile
 
+    # The dataset at the end needs xarray (and pandas), about 0.8 s to import: imported
+    # in a thread while the chunks run, which leave Python's lock free.
+    preload = threading.Thread(target=importlib.import_module, args=("xarray",), daemon=True)
+    preload.start()
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t_run = time.perf_counter()
     t_write = 0.0

@@ -147,7 +147,7 @@ def run(args) -> int:
         print(f"  warning: {w}")
     if posterior is not None:
         s = posterior.summary()
-        wall = sum(v for v in s["wall_time_s"].values() if isinstance(v, int | float))
+        wall = s["wall_time_s"]["total"]
         print(f"  posterior: {s['divergences']} divergences, {wall:.1f} s")
         for name, q in s["parameters"].items():
             print(f"    {name}: mean {q['mean']:.6g}, sd {q['sd']:.3g}, R-hat {q['rhat']}, "
