@@ -459,26 +459,37 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
         a[:] = values
     progress = member_layout(sw)[2]["progress"]
     array("progress", (n,), "float64", np.nan, ["progress"], progress[2])[:] = progress[1]
+    # The ~50 empty arrays (metadata only) are made concurrently: one after another,
+    # each waits on its own file write (0.3-0.6 s for the 10,000-member benchmark).
+    empty = []
+
+    def later(name, shape, dtype, fill, dims, attrs, compressors="auto", chunks=None):
+        chunks = chunks or ((min(c, shape[0]), *shape[1:]) if shape else ())
+        empty.append(
+            dict(name=name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill,
+                 dimension_names=dims, attributes=attrs, compressors=compressors)
+        )  # fmt: skip
+
     for name in () if summaries_only else COLUMNS:
         attrs = {**variable_attrs(name), "coordinates": coordinates}
         # Uncompressed: zstd halves the write speed and saves ~5 % on float64 states; an
         # all-NaN chunk (a column undefined for open-loop runs) is not written at all.
-        array(name, (len(rows), n), "float64", np.nan, ["member", "progress"], attrs, None)
+        later(name, (len(rows), n), "float64", np.nan, ["member", "progress"], attrs, None)
     for name in SUMMARY_UNITS:
         dtype, fill = ("int64", 0) if name == "num_steps" else ("float64", np.nan)
         # Uncompressed too, so that `_RawArray` writes them (2 kB a chunk).
-        array(name, rows.shape, dtype, fill, ["member"], {**variable_attrs(name)}, None)
+        later(name, rows.shape, dtype, fill, ["member"], {**variable_attrs(name)}, None)
     for name in TEXT_VARIABLES:
-        array(name, rows.shape, str, "", ["member"], {**variable_attrs(name)})
-    group.create_array(
-        "chunk_done",
-        shape=(sw.num_chunks,),
-        chunks=(1,),
-        dtype="bool",
-        fill_value=False,
-        dimension_names=["chunk"],
-        attributes={"long_name": "chunk i's rows are written (set after its data)"},
-    )
+        later(name, rows.shape, str, "", ["member"], {**variable_attrs(name)})
+    done = {"long_name": "chunk i's rows are written (set after its data)"}
+    later("chunk_done", (sw.num_chunks,), "bool", False, ["chunk"], done, chunks=(1,))
+
+    async def make_all():
+        await asyncio.gather(*(group._async_group.create_array(**kw) for kw in empty))
+
+    from zarr.core.sync import sync
+
+    sync(make_all())
     info = {
         "format": _FORMAT,
         "hash": sweep_hash(sw),
