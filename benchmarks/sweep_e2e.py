@@ -10,9 +10,10 @@ solve and write from the sweep's own timing attributes; runs/s end to end is N o
 whole command's wall time minus the interpreter's import.
 
 The kernel's runs/s is the same members' solve alone, in this process, after warm-up
-(median of 3, `block_until_ready`), and the serial scipy LSODA rate is measured here too,
-at the accuracy-matched tolerances of RESULTS.md (both within 1e-5 m of a tight
-reference: Rodas4P2 rtol 1e-4, LSODA rtol 1e-4), on a few members.
+(median of 3, `block_until_ready`), and the serial scipy LSODA rate is measured in fresh
+interpreters before and after (the better of the two), at the accuracy-matched
+tolerances of RESULTS.md (both within 1e-5 m of a tight reference: Rodas4P2 rtol 1e-4,
+LSODA rtol 1e-4), on a few members.
 """
 
 import argparse
@@ -104,6 +105,16 @@ def kernel_rate(n: int, rtol: float | None) -> float:
     return n / statistics.median(times)
 
 
+def scipy_rate_fresh(k: int = 6) -> float:
+    """`scipy_rate` in a fresh interpreter: the serial baseline as a scipy user runs it,
+    not in this process after JAX has run its sweeps (measured here in-process after the
+    sweeps: 57 runs/s, against 92 alone)."""
+    code = (f"import sys; sys.path.insert(0, {str(HERE)!r}); import sweep_e2e as e; "
+            f"print(e.scipy_rate({k}))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def scipy_rate(k: int = 6) -> float:
     import scipy_reference as sr
 
@@ -125,6 +136,7 @@ def main() -> None:
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     result = {"import_s": import_time(), "rows": []}
+    lsoda_before = scipy_rate_fresh()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         for rtol in (None, 1e-4):
@@ -141,7 +153,9 @@ def main() -> None:
                        "e2e_over_kernel": e2e / kernel}  # fmt: skip
                 result["rows"].append(row)
                 print(json.dumps(row), flush=True)
-    result["scipy_lsoda_runs_per_s"] = scipy_rate()
+    # The best of two fresh measurements, before and after the sweeps (the ratio against
+    # it is the conservative one).
+    result["scipy_lsoda_runs_per_s"] = max(lsoda_before, scipy_rate_fresh())
     for row in result["rows"]:
         row["e2e_over_scipy"] = row["e2e_runs_per_s_warm"] / result["scipy_lsoda_runs_per_s"]
     args.out.parent.mkdir(parents=True, exist_ok=True)

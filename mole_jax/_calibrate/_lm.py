@@ -30,7 +30,10 @@ failure, non-finite state) counts as a rejection.
 converged when, after an accepted step, the Gauss-Newton decrement ``g^T H^+ g / L``
 (the relative decrease a full Gauss-Newton step would still bring) is below ``ftol``, or
 the gradient is below ``gtol L``, or the relative loss change stays below ``ftol`` for
-``patience`` steps; and when no step decreases the loss (``lambda`` past `LAMBDA_MAX`)
+``patience`` steps; when a step is rejected while the decrement is below the loss's
+roughness (`NOISE_FLOOR`, 1e-6: measured on ``calibration/joint.toml``, the fit reached
+its minimum in 14 iterations and then spent 11 more rejecting steps at a decrement of
+1.5e-8); and when no step decreases the loss (``lambda`` past `LAMBDA_MAX`)
 while a full Gauss-Newton step would gain less than `STALL_DECREMENT` of the loss (0.1 %,
 the final check's `GN_DECREMENT_TOL`): adaptive solver steps make the loss rough at about
 1e-6 relative, and along directions the data barely determine, the Gauss-Newton model's
@@ -46,7 +49,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._progress import AbstractProgressMeter
-from ._convergence import GN_DECREMENT_TOL, Convergence
+from ._convergence import GN_DECREMENT_TOL, NOISE_FLOOR, Convergence
 
 #: Initial ``lambda`` relative to the largest diagonal entry of ``H`` (Nielsen's tau).
 TAU = 1e-3
@@ -315,6 +318,13 @@ def levenberg_marquardt(
                         stop = f"relative loss change < ftol for {rule.patience} steps"
                     if stop is not None:
                         converged[b] = True
+                elif decrement[b] < NOISE_FLOOR:
+                    # A rejected step where a full Gauss-Newton step would gain less than
+                    # the loss's roughness: nothing left to resolve (growing lambda to
+                    # LAMBDA_MAX would only spend about ten more evaluations).
+                    stop = (f"no step decreases the loss (a Gauss-Newton step would gain "
+                            f"{decrement[b]:.1e} of it: below the loss's resolution)")  # fmt: skip
+                    converged[b] = True
                 elif lam[b] > LAMBDA_MAX * max(d[b].max(), 1e-300):
                     at_floor = decrement[b] < STALL_DECREMENT
                     stop = "no step decreases the loss" + (

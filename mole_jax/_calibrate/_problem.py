@@ -37,6 +37,7 @@ starting points, tolerances or data of the same shapes reuse them
 """
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -231,7 +232,8 @@ evaluation_program = Program(
 
 
 def _stack(terms: Sequence[Term]) -> Term:
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *terms)
+    # On the host: as eager jnp.stack, each leaf's shape compiles apart (0.1 s cold).
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *terms)
 
 
 def _size(terms: Term) -> tuple[int, int]:
@@ -291,7 +293,15 @@ class CalibrationProblem:
         return value, grad, good
 
     def to_natural(self, u) -> np.ndarray:
-        return np.asarray(self.objective.to_natural(jnp.asarray(u, dtype=float)))
+        return self._natural(u)[0]
+
+    def _natural(self, u) -> tuple[np.ndarray, np.ndarray]:
+        """``p(u)`` and ``dp/du`` (elementwise) on the host, by one compiled program (as
+        eager operations, each of the transforms' steps compiled apart: about 0.4 s of a
+        cold calibration)."""
+        o = self.objective
+        p, dp = _natural_jvp(jnp.asarray(u, dtype=float), o.kinds, o.lo, o.hi, o.ref)
+        return np.asarray(p), np.asarray(dp)
 
     def to_transformed(self, p) -> np.ndarray:
         return self.objective.from_natural(p)
@@ -364,9 +374,7 @@ class CalibrationProblem:
         """The statistics' coordinates ``q(u)`` (`natural`: ``log p``, or ``p`` for
         sensor parameters) and ``dq/du`` per component (the transforms are
         elementwise)."""
-        u = jnp.asarray(u, dtype=float)
-        p, dp = jax.jvp(self.objective.to_natural, (u,), (jnp.ones_like(u),))
-        p, dp = np.asarray(p), np.asarray(dp)
+        p, dp = self._natural(u)
         signed = np.array([c.signed for c in self.free])
         safe = np.where(signed | ~(p > 0), 1.0, p)  # log of a positive parameter only
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
@@ -379,6 +387,12 @@ class CalibrationProblem:
         (one point of `evaluate`)."""
         ev = self.evaluate(self.to_transformed(p))
         return ev.jac_log[0], ev.res[0], [x[0] for x in ev.preds], bool(ev.ok[0])
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _natural_jvp(u, kinds, lo, hi, ref):
+    """``(p(u), dp/du)``: the transforms are elementwise, so one JVP along ones."""
+    return jax.jvp(lambda v: to_natural(v, kinds, lo, hi, ref), (u,), (jnp.ones_like(u),))
 
 
 def build_problem(

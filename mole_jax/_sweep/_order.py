@@ -27,10 +27,12 @@ tolerances): the steps (177-393) depend on the radius in bumps (particular radii
 380 steps, their neighbours 220: how the plan's segment changes fall against the saves and
 the controller's transients), which no cheap formula ranks (Spearman 0.53 for the estimate
 above; a pilot solve at ``rtol = 1e-2`` ranks them at 0.13). Lockstep efficiency (member
-steps over what the per-device loops ran): 0.91 in the grid's own order, whose neighbours
-share a radius; 0.60 sorted by the estimate, the same as a random order (0.59); 0.98 for
-an oracle that knew the steps. A grid's neighbours are alike, so its own order is the
-better default; ``"cost"`` stays for member lists with no such order.
+steps over what the per-device loops ran), computed from the members' steps: 0.91 in the
+grid's own order, whose neighbours share a radius; 0.60 sorted by the estimate, the same
+as a random order (0.59); 0.98 sorted by the true steps. The sweep's own
+``lockstep_efficiency`` (the loops' actual steps, padding included) reads 0.83 and 0.60.
+A grid's neighbours are alike, so its own order is the better default; ``"cost"`` stays
+for member lists with no such order.
 """
 
 import numpy as np
