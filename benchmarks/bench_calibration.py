@@ -162,8 +162,11 @@ def write_section() -> None:
         "processes, import included; cold: empty compilation cache; warm: the second process "
         "on the cache the first left. Loss / best: against the lowest loss any variant of "
         "either table reached (the earlier code also fitted the forces of the sample on the "
-        "plan's end, which are now left out: its losses are over 3 more residuals). Targets "
-        "(issue 11): cold under 30 s, warm under 10 s.",
+        "plan's end, which are now left out: its losses are over 3 more residuals). Variants: "
+        "`default` is the study as shipped (Levenberg-Marquardt, then the profile likelihoods "
+        "of its poorly determined parameters, here two gains); `lm` is the fit and its "
+        'statistics alone (`profile = "none"`); `lbfgs`, `adam` the other optimisers '
+        "(no profiles). Targets (issue 11): cold under 30 s, warm under 10 s.",
         "",
     ]
     docs = [("now", json.loads(now.read_text()))]

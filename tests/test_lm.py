@@ -115,6 +115,26 @@ def test_profile_interval_of_a_parabola_is_the_wald_interval():
     # A profile that never rises past the threshold on one side is open there.
     lo, hi = _profile.interval(values, np.where(values > p0, 0.5, delta), p0)
     assert hi is None and lo == pytest.approx(expected[0], rel=1e-12)
+    # Measured from the profile's own minimum, not the fit: the same parabola centred at
+    # p1, read with the fit at p0 (where delta is 2.1), gives p1's interval.
+    p1 = p0 * math.exp(math.sqrt(2.1) * s)
+    values = np.sort(np.append(p0 * np.exp(np.linspace(-6 * s, 6 * s, 121)), p0))
+    delta = (np.log(values / p0) / s) ** 2
+    delta1 = (np.log(values / p1) / s) ** 2
+    delta1 -= delta1.min()
+    lo, hi = _profile.interval(values, delta1, p0)
+    assert lo < p0 < p1 < hi
+    np.testing.assert_allclose(
+        [lo, hi], p1 * np.exp(np.array([-1, 1]) * math.sqrt(_profile.CHI2_95) * s), rtol=2e-3
+    )
+    # The fit inside (delta 2) but cut off by a bump (5) from the profile's minimum (0),
+    # as found on calibration/all_gains.toml: the interval spans both regions, where
+    # reading outward from the fit stopped at the bump.
+    x = np.log(values / p0) / s
+    two = np.select([np.abs(x) <= 1, (x > 1) & (x < 2), (x >= 2) & (x <= 4)], [2.0, 5.0, 0.0], 10.0)
+    lo2, hi2 = _profile.interval(values, two, p0)
+    assert p0 * math.exp(-1.1 * s) < lo2 < p0 * math.exp(-s)
+    assert p0 * math.exp(3.9 * s) < hi2 < p0 * math.exp(4.1 * s)  # x = 4 is on the grid
 
 
 def test_grid_respects_bounds():

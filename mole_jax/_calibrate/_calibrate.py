@@ -131,7 +131,7 @@ def calibrate(
                                                rule, meter, callback)  # fmt: skip
         best = _best(trace) if starts > 1 else 0
         fit = _lm_fit(trace, best, steps, earlier)
-        evaluations = trace.evaluations + 1 + rounds
+        evaluations = sum(t.evaluations for t in (*earlier, trace)) + 1 + rounds
         start, final = first.member(0), trace.evaluation.member(best)
         lr0 = None
         if starts > 1:
@@ -337,10 +337,22 @@ def _outlier_warnings(outliers, robust, threshold) -> list[str]:
             f"{shown}{more}{advice}"]  # fmt: skip
 
 
+#: A profile whose minimum lies this far (chi2) below the fit's gets a warning.
+PROFILE_BELOW_FIT = 1.0
+
+
 def _profile_warnings(profiles) -> list[str]:
     out = []
     for pr in profiles:
         lo, hi = pr["interval_95"]
+        below = pr.get("fit_delta_chi2", 0.0)
+        if below > PROFILE_BELOW_FIT:
+            out.append(
+                f"{pr['parameter']}: its profile reaches a chi2 {below:.3g} below the fit's, at "
+                f"{pr['profile_minimum']:.4g}: the noise model's optimum along it is not the "
+                "fitted value (the fit minimises the study's weighted loss); the interval is "
+                "the profile's"
+            )
         if lo is not None and hi is not None:
             continue
         side = {(True, False): "below", (False, True): "above"}.get(

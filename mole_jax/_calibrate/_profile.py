@@ -46,29 +46,31 @@ def grid(p: float, sd_log: float | None, lo: float, hi: float, points: int) -> n
 
 def interval(values: np.ndarray, delta: np.ndarray, p: float) -> list[float | None]:
     """The 95 % interval ``[lower, upper]`` from the profile ``delta`` (chi2 - chi2_min)
-        on ``values`` (sorted, containing the fit ``p``), interpolating ``sqrt(delta)``
-    linearly in ``log p``; None on an open side."""
+    on ``values`` (sorted): from the lowest to the highest grid value whose ``delta`` is
+    below `CHI2_95`, each end interpolated with its outer neighbour (``sqrt(delta)``
+    linear in ``log p``: exact for a parabola); None on a side where the last explored
+    value is still inside (open). Measured from the profile's own minimum, not from the
+    fit ``p`` (unused; kept for the callers): the fit minimises the study's weighted loss,
+    the profile the noise model's chi2, and along a valley the data barely see the two
+    minima can lie apart (found on ``calibration/all_gains.toml``, where reading outward
+    from the fit left out the profile's minimum and the truth). A profile with two
+    separate regions below the threshold gets the interval spanning both."""
     ok = np.isfinite(delta)
     values, delta = values[ok], delta[ok]
-    k = int(np.argmin(np.abs(values - p)))
-    out: list[float | None] = []
-    for side in (-1, 1):
-        found = None
-        idx = range(k, -1, -1) if side < 0 else range(k, len(values))
-        prev = None
-        for i in idx:
-            if prev is not None and delta[i] >= CHI2_95 > delta[prev]:
-                # Between the last point inside and the first outside, linear in log p
-                # for sqrt(delta) (exact for a parabola).
-                a, b = math.sqrt(max(delta[prev], 0.0)), math.sqrt(delta[i])
-                f = (math.sqrt(CHI2_95) - a) / (b - a)
-                found = float(
-                    np.exp(np.log(values[prev]) + f * (np.log(values[i]) - np.log(values[prev])))
-                )
-                break
-            prev = i
-        out.append(found)
-    return out
+    inside = np.flatnonzero(delta < CHI2_95)
+    if inside.size == 0:
+        return [None, None]
+
+    def crossing(i_in: int, i_out: int) -> float:
+        a, b = math.sqrt(max(delta[i_in], 0.0)), math.sqrt(delta[i_out])
+        f = (math.sqrt(CHI2_95) - a) / (b - a)
+        log_in, log_out = np.log(values[i_in]), np.log(values[i_out])
+        return float(np.exp(log_in + f * (log_out - log_in)))
+
+    first, last = int(inside[0]), int(inside[-1])
+    lower = crossing(first, first - 1) if first > 0 else None
+    upper = crossing(last, last + 1) if last < len(values) - 1 else None
+    return [lower, upper]
 
 
 def summarise(name: str, values: np.ndarray, chi2: np.ndarray, ok: np.ndarray, p: float,
@@ -80,10 +82,14 @@ def summarise(name: str, values: np.ndarray, chi2: np.ndarray, ok: np.ndarray, p
     wald = (None if sd_log is None else
             [p * math.exp(-1.959964 * sd_log), p * math.exp(1.959964 * sd_log)])  # fmt: skip
     lo, hi = interval(values, delta, p)
+    i_min = int(np.nanargmin(chi2)) if np.isfinite(chi2).any() else None
     return {
         "parameter": name,
         "values": [float(v) for v in values],
         "delta_chi2": [None if not np.isfinite(d) else float(d) for d in delta],
+        # Where the profile is lowest, and by how much the fit's own chi2 lies above it.
+        "profile_minimum": None if i_min is None else float(values[i_min]),
+        "fit_delta_chi2": float(chi2_fit - best),
         "interval_95": [lo, hi],
         "explored": [float(values.min()), float(values.max())],
         "gauss_newton_95": wald,

@@ -150,8 +150,10 @@ def run(args) -> int:
         wall = s["wall_time_s"]["total"]
         print(f"  posterior: {s['divergences']} divergences, {wall:.1f} s")
         for name, q in s["parameters"].items():
-            print(f"    {name}: mean {q['mean']:.6g}, sd {q['sd']:.3g}, R-hat {q['rhat']}, "
-                  f"bulk ESS {q['ess_bulk']}")  # fmt: skip
+            rhat = "n/a" if q["rhat"] is None else f"{q['rhat']:.3f}"
+            ess = "n/a" if q["ess_bulk"] is None else f"{q['ess_bulk']:.0f}"
+            print(f"    {name}: mean {q['mean']:.6g}, sd {q['sd']:.3g}, R-hat {rhat}, "
+                  f"bulk ESS {ess}")  # fmt: skip
         for w in s["warnings"]:
             print(f"  posterior warning: {w}")
     return 0
