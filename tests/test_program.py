@@ -17,6 +17,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from mole_jax import _program
 from mole_jax._program import Program
 
 SCRIPT = r"""
@@ -86,12 +87,16 @@ def test_new_values_do_not_recompile_new_structures_do():
     assert sorted(s[0][0] for s in prog.structures()) == [(4,), (4,), (5,)]
 
 
-def test_structures_compiled_from_threads_trace_one_at_a_time():
+def test_structures_compiled_from_threads_trace_one_at_a_time(tmp_path, monkeypatch):
     """Two structures first called from two threads: each compiles once and gives its
     own result, and their tracing never overlaps (`_program._TRACING`), so that one
     structure's XLA compile runs while the next is traced."""
     import threading
     import time
+
+    # An empty export folder: an export left in the user's cache by an earlier run
+    # would be loaded instead of traced, and there would be no tracing to observe.
+    monkeypatch.setattr(_program, "_export_dir", lambda: tmp_path / "exported")
 
     spans = []
 
@@ -114,9 +119,10 @@ def test_structures_compiled_from_threads_trace_one_at_a_time():
         t.join()
     np.testing.assert_allclose(out[1], 3.0)
     np.testing.assert_allclose(out[2], 4.0)
-    assert prog.compilations == 2
-    (a0, a1), (b0, b1) = sorted(spans)[:1] + sorted(spans)[-1:]
-    assert len(spans) == 2 and a1 <= b0  # traced once each, one after the other
+    assert prog.compilations == 2 and prog.loaded == 0
+    assert len(spans) == 2
+    (a0, a1), (b0, b1) = sorted(spans)
+    assert a1 <= b0  # traced once each, one after the other
 
 
 SWEEP = """
