@@ -99,8 +99,14 @@ def kernel_rate(n: int, rtol: float | None) -> float:
     times = []
     for _ in range(3):
         start = time.perf_counter()
-        for c in chunks:
-            runner(c)  # fetches results to the host: a kernel includes its outputs
+        # As the sweep runs them: chunk i + 1 submitted before chunk i is fetched (a
+        # kernel includes fetching its outputs to the host).
+        running = runner.submit(chunks[0])
+        for c in chunks[1:]:
+            following = runner.submit(c)
+            runner.fetch(running)
+            running = following
+        runner.fetch(running)
         times.append(time.perf_counter() - start)
     return n / statistics.median(times)
 

@@ -69,6 +69,14 @@ def test_streamed_grid_equals_in_memory(grid, tmp_path):
     _same(streamed, grid)
     assert list(streamed.variables) == list(grid.variables)
     assert streamed.attrs["lockstep_efficiency"] == grid.attrs["lockstep_efficiency"]
+    # Run again over it: the old store is renamed aside and removed in a thread, as is
+    # one a killed process left half removed; none is left once the run has returned.
+    stale = tmp_path / ".sweep.zarr.old-killed"
+    (stale / "x" / "c").mkdir(parents=True)
+    (stale / "x" / "c" / "0").write_bytes(b"old")
+    again = _sweep_of(GRID, store=tmp_path / "sweep.zarr")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep.zarr"]
+    _same(again, grid)
 
 
 def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
@@ -111,9 +119,43 @@ def test_streamed_zip_and_summary_csv_equal_in_memory(tmp_path):
     assert streamed["x"].dims == ("member", "progress")
     _same(streamed, mem)
     _sweep.write_summary_csv(mem, tmp_path / "mem.csv")
-    store = _sweep.open_store(tmp_path / "sweep.zarr", sw, resume=True)
-    store.write_summary_csv(tmp_path / "store.csv", block=2)
+    _sweep.write_summary_csv(streamed, tmp_path / "store.csv", block=2)
     assert (tmp_path / "store.csv").read_text() == (tmp_path / "mem.csv").read_text()
+    # From the store without xarray (what the command line writes for large sweeps).
+    store = sw.run_to_store(tmp_path / "again.zarr")
+    store.write_summary_csv(tmp_path / "store2.csv", block=2)
+    assert (tmp_path / "store2.csv").read_text() == (tmp_path / "mem.csv").read_text()
+    # Read back from the store alone (as a resumed run whose chunks another process
+    # wrote), not from what this process held: the same dataset.
+    reopened = _sweep.open_store(tmp_path / "sweep.zarr", sw, resume=True)
+    assert not reopened._held_rows.any()
+    _same(reopened.finish(json.loads(streamed.attrs["timing"]), {}), mem)
+
+
+NO_XARRAY = """
+import json, sys
+import mole_jax
+from mole_jax import _sweep
+sw = _sweep.prepare(json.loads(sys.argv[1]), json.loads(sys.argv[2]), mode="zip", num_save=7,
+                    chunk_size=2)
+store = sw.run_to_store(sys.argv[3])
+store.write_summary_csv(sys.argv[4])
+print(json.dumps({"xarray": "xarray" in sys.modules, "failed": store.attrs["num_failed"]}))
+"""
+
+
+def test_a_store_and_its_summary_csv_without_xarray(tmp_path):
+    """`Sweep.run_to_store` and `SweepStore.write_summary_csv` never import xarray (0.8-1.2
+    s of a large sweep's command line, which writes no dataset file); a real subprocess,
+    as a fresh command line starts."""
+    env = {**os.environ, "JAX_ENABLE_X64": "1"}
+    args = [json.dumps(BASE), json.dumps(ZIP), str(tmp_path / "s.zarr"), str(tmp_path / "s.csv")]
+    done = subprocess.run([sys.executable, "-c", NO_XARRAY, *args], env=env,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == {"xarray": False, "failed": 0}
+    _sweep.write_summary_csv(_sweep_of(ZIP, mode="zip"), tmp_path / "mem.csv")
+    assert (tmp_path / "s.csv").read_text() == (tmp_path / "mem.csv").read_text()
 
 
 def test_chunk_metrics_equal_member_metrics():

@@ -5,9 +5,10 @@ from ._dataset import (
     SUMMARY_CSV_COLUMNS as SUMMARY_CSV_COLUMNS,
     SUMMARY_UNITS as SUMMARY_UNITS,
     chunk_metrics as chunk_metrics,
+    coordinate as coordinate,
     flat_members as flat_members,
     member_metrics as member_metrics,
-    member_table as member_table,
+    member_values as member_values,
     write_netcdf as write_netcdf,
     write_summary_csv as write_summary_csv,
 )

@@ -256,8 +256,18 @@ class ChunkRunner:
 
     def __call__(self, index: np.ndarray) -> ChunkResult:
         """Run the members ``index`` (at most one chunk) and fetch their results."""
+        return self.fetch(self.submit(index))
+
+    def submit(self, index: np.ndarray):
+        """Start the members ``index`` (at most one chunk) on the devices and return at
+        once (JAX's asynchronous dispatch); `fetch` waits for their results. A chunk
+        submitted before the previous one is fetched keeps the devices busy meanwhile."""
         compiled = _COMPILED[self.key][0]
-        out, stats = compiled(*jax.tree.leaves(self._batch(self._padded(index))))
+        return index, compiled(*jax.tree.leaves(self._batch(self._padded(index))))
+
+    def fetch(self, submitted) -> ChunkResult:
+        """The results of a `submit`ted chunk, on the host."""
+        index, (out, stats) = submitted
         k = len(index)
         out, stats = jax.device_get((out, stats))
         steps = np.asarray(stats["num_steps"])[:k]

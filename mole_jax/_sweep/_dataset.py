@@ -259,29 +259,26 @@ def lockstep_efficiency(num_steps, chunks: list[np.ndarray], chunk_size: int) ->
     return float(np.sum(num_steps) / cost) if cost else 1.0
 
 
-def _item(v):
-    return v.item() if hasattr(v, "item") else v
-
-
-def summary_rows(keys, values, per, start: int = 0) -> tuple[list[str], list[list]]:
+def summary_rows(keys, values, per, start: int = 0) -> tuple[list[str], list[tuple]]:
     """Rows of ``summary.csv`` for a block of members from ``start``: ``values`` (swept
     key -> the block's values) and ``per`` (per-member variable -> the block's values)."""
     header = [*keys, *SUMMARY_CSV_COLUMNS, "member"]
     k = len(per["status"])
     cols = [values[key] for key in keys] + [per[_CSV_SOURCE.get(c, c)] for c in SUMMARY_CSV_COLUMNS]
-    rows = [[_item(col[i]) for col in cols] + [start + i] for i in range(k)]
-    return header, rows
+    # Python scalars column by column (``tolist``), not element by element.
+    cols = [np.asarray(col).tolist() for col in cols] + [range(start, start + k)]
+    return header, list(zip(*cols, strict=True))
 
 
-def member_table(ds) -> tuple[list[str], list[list]]:
-    """Rows of ``summary.csv``: swept values, then `SUMMARY_CSV_COLUMNS`, then the member
-    index (last, so the first columns are the swept keys as README.md says)."""
-    keys = json.loads(ds.attrs["swept_keys"])
-    flat = ds.stack(_m=list(ds["status"].dims)) if ds["status"].ndim > 1 else ds
-    values = {k: flat[k].values for k in keys}
-    names = {_CSV_SOURCE.get(c, c) for c in SUMMARY_CSV_COLUMNS}
-    per = {name: flat[name].values for name in names}
-    return summary_rows(keys, values, per)
+def member_values(ds, name: str) -> np.ndarray:
+    """``name`` (a swept key or a per-member variable) for every member, in member order:
+    a grid's swept coordinates broadcast over the members, nothing of the trajectories
+    read."""
+    dims = ds["status"].dims
+    var = ds[name]
+    if var.dims != dims:
+        var = var.broadcast_like(ds["status"]).transpose(*dims)
+    return np.asarray(var.values).reshape(-1)
 
 
 def csv_cell(v):
@@ -291,15 +288,37 @@ def csv_cell(v):
     return v
 
 
-def write_summary_csv(ds, path: pathlib.Path) -> None:
+def summary_csv_sources() -> list[str]:
+    """The per-member variables ``summary.csv`` reads."""
+    return sorted({_CSV_SOURCE.get(c, c) for c in SUMMARY_CSV_COLUMNS})
+
+
+def write_summary_rows(path, keys, values, per, block: int = 4096) -> None:
+    """``summary.csv`` (`summary_rows`) from every member's swept ``values`` and
+    per-member variables ``per`` (in member order), ``block`` members' rows at a time."""
     import csv
 
-    header, rows = member_table(ds)
+    size = len(per["status"])
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(header)
-        for row in rows:
-            w.writerow([csv_cell(v) for v in row])
+        for a in range(0, max(size, 1), block):
+            b = min(a + block, size)
+            header, rows = summary_rows(
+                keys, {k: v[a:b] for k, v in values.items()}, {k: v[a:b] for k, v in per.items()},
+                start=a,
+            )  # fmt: skip
+            if a == 0:
+                w.writerow(header)
+            w.writerows([csv_cell(v) for v in row] for row in rows)
+
+
+def write_summary_csv(ds, path: pathlib.Path, block: int = 4096) -> None:
+    """``summary.csv`` of a sweep's dataset (in memory or read from its store: only the
+    per-member variables are read), ``block`` members' rows at a time."""
+    keys = json.loads(ds.attrs["swept_keys"])
+    values = {k: member_values(ds, k) for k in keys}
+    per = {name: member_values(ds, name) for name in summary_csv_sources()}
+    write_summary_rows(path, keys, values, per, block)
 
 
 def write_netcdf(ds, path: pathlib.Path) -> str:

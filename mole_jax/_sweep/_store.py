@@ -38,6 +38,7 @@ import math
 import os
 import pathlib
 import shutil
+import threading
 import time
 import uuid
 
@@ -49,14 +50,14 @@ from ._dataset import (
     TEXT_VARIABLES,
     chunk_summaries,
     coordinate,
-    csv_cell,
     key_attrs,
     lockstep_efficiency,
     member_layout,
     result_attrs,
-    summary_rows,
+    summary_csv_sources,
     sweep_attrs,
     variable_attrs,
+    write_summary_rows,
 )
 from ._spec import SweepError, SweepSpec
 
@@ -130,6 +131,13 @@ class SweepStore:
         self._arrays: dict = {}
         self._raws: dict = {}
         self._loop = None  # the event loop of `write_chunk`'s asynchronous writes
+        # The per-member variables of the chunks this process wrote, by row (a few numbers
+        # a member): the dataset and summary.csv at the end need them all, and reading
+        # them back from the store's chunk files cost 0.6 s for 10,000 members.
+        self._held: dict[str, np.ndarray] = {}
+        self._held_rows = np.zeros(len(self._rows), dtype=bool)
+        self._removing = None  # the thread removing the store this one replaced
+        self.attrs: dict | None = None  # the dataset's attributes, once `close`d
 
     @property
     def rows(self) -> np.ndarray:
@@ -179,8 +187,9 @@ class SweepStore:
                 f"{self.path}: chunk {chunk_index} holds other members than the sweep's "
                 f"chunk {chunk_index} (members {index[:3].tolist()}...)"
             )
+        summaries = chunk_summaries(self.sweep, index, result)
         values = {} if self.summaries_only else dict(result.columns)
-        values.update(chunk_summaries(self.sweep, index, result))
+        values.update(summaries)
         rows = slice(a, b)
         for k in list(values):
             raw = self._raw(k)
@@ -197,6 +206,12 @@ class SweepStore:
             self._loop = asyncio.new_event_loop()
         self._loop.run_until_complete(put())
         self._array("chunk_done")[chunk_index] = True
+        for name, v in summaries.items():
+            if name not in self._held:
+                dtype = object if name in TEXT_VARIABLES else v.dtype
+                self._held[name] = np.empty(len(self._rows), dtype=dtype)
+            self._held[name][a:b] = v
+        self._held_rows[a:b] = True
 
     def _member_order(self) -> np.ndarray:
         """``order[m]``: the row member ``m`` is stored in."""
@@ -208,12 +223,14 @@ class SweepStore:
     def read(self, name: str, members: np.ndarray | slice = slice(None)) -> np.ndarray:
         """The values of per-member variable ``name`` for ``members``, in member order."""
         rows = self._member_order()[members]
+        if name in self._held and self._held_rows[rows].all():
+            return self._held[name][rows]
         return _read_rows(self._array(name), rows)
 
-    def finish(self, timing: dict, memory: dict):
-        """Record the run's timing and memory in the store and return its dataset."""
-        import xarray as xr
-
+    def close(self, timing: dict, memory: dict) -> dict:
+        """Record the run's timing and memory in the store, once every chunk is written;
+        returns the dataset's attributes (also `attrs`). Needs no xarray: a command that
+        writes only ``summary.csv`` from a large store never imports it."""
         sw = self.sweep
         missing = sw.num_chunks - len(self.done_chunks())
         if missing:
@@ -221,12 +238,15 @@ class SweepStore:
         if self._loop is not None:
             self._loop.close()
             self._loop = None
+        if self._removing is not None:  # long done: the old store is gone when we return
+            self._removing.join()
+            self._removing = None
         memory = {"bytes_per_member": sw.bytes_per_member, **memory}
         status = self.read("status")
-        warnings = self.read("warnings")
+        texts = self.read("warnings")
         attrs = sweep_attrs(sw)
         lockstep = lockstep_efficiency(self.read("num_steps"), sw.chunks(), sw.chunk_size)
-        attrs.update(result_attrs(status, warnings, memory, timing, lockstep))
+        attrs.update(result_attrs(status, texts, memory, timing, lockstep))
         self._group.attrs.update(attrs)
         import warnings
 
@@ -238,41 +258,45 @@ class SweepStore:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", zarr.errors.ZarrUserWarning)
             zarr.consolidate_metadata(self._group.store)
-        dims, shape, coords = member_layout(sw)
+        self.attrs = attrs
+        return attrs
+
+    def dataset(self):
+        """The closed store's `xarray.Dataset`: per-member variables in memory, the
+        trajectories read from the store when indexed."""
+        import xarray as xr
+
+        if getattr(self, "attrs", None) is None:
+            raise StoreError(f"{self.path}: the sweep has not been closed (`close`) yet")
+        dims, shape, coords = member_layout(self.sweep)
         if self.summaries_only:
             del coords["progress"]
         order = self._member_order()
         data = {}
         for name in self.variables:
             arr = self._array(name)
-            lazy = _MemberArray(arr, order, shape, text=name in TEXT_VARIABLES)
-            var_dims = [*dims, "progress"] if len(arr.shape) == 2 else dims
-            data[name] = xr.Variable(var_dims, _lazy(lazy), variable_attrs(name))
-        return xr.Dataset(data, coords=coords, attrs=attrs)
+            var_attrs = variable_attrs(name)
+            if len(arr.shape) == 2:  # a trajectory: read when asked for
+                lazy = _MemberArray(arr, order, shape)
+                data[name] = xr.Variable([*dims, "progress"], _lazy(lazy), var_attrs)
+            else:  # a few numbers a member: in memory
+                data[name] = xr.Variable(dims, self.read(name).reshape(shape), var_attrs)
+        return xr.Dataset(data, coords=coords, attrs=dict(self.attrs))
+
+    def finish(self, timing: dict, memory: dict):
+        """`close`, then the `dataset`."""
+        self.close(timing, memory)
+        return self.dataset()
 
     def write_summary_csv(self, path: pathlib.Path, block: int = 4096) -> None:
-        """``summary.csv`` from the store's per-member variables, ``block`` members at a
-        time (the rows of `mole_jax._sweep.write_summary_csv`)."""
-        import csv
-
-        sw = self.sweep
-        keys = list(sw.spec.axes)
-        columns = sw.spec.columns()
-        # The per-member arrays are read whole (a few numbers per member); the rows, as
-        # Python lists, a block at a time.
-        per_member = {name: self.read(name) for name in (*SUMMARY_UNITS, "status")}
-        with open(path, "w", newline="") as f:
-            w = csv.writer(f)
-            first = True
-            for a in range(0, sw.size, block):
-                b = min(a + block, sw.size)
-                values = {k: coordinate(columns[k][a:b]) for k in keys}
-                per = {name: v[a:b] for name, v in per_member.items()}
-                header, rows = summary_rows(keys, values, per, start=a)
-                if first:
-                    w.writerow(header)
-                    first = False
-                w.writerows([csv_cell(v) for v in row] for row in rows)
+        """``summary.csv`` from the store's per-member variables (those this process
+        wrote are in memory), without xarray: the rows of
+        `mole_jax._sweep.write_summary_csv` of its dataset."""
+        columns = self.sweep.spec.columns()
+        keys = list(self.sweep.spec.axes)
+        values = {k: coordinate(columns[k]) for k in keys}
+        per = {name: self.read(name) for name in summary_csv_sources()}
+        write_summary_rows(path, keys, values, per, block)
 
 
 class _RawArray:
@@ -372,14 +396,14 @@ def _read_rows(arr, rows: np.ndarray, rest: tuple = ()) -> np.ndarray:
 
 
 class _MemberArray:
-    """A store variable seen in member order and shape: ``(*member_shape, *rest)``."""
+    """A numeric store variable seen in member order and shape: ``(*member_shape, *rest)``."""
 
-    def __init__(self, arr, order: np.ndarray, member_shape: tuple[int, ...], *, text: bool):
+    def __init__(self, arr, order: np.ndarray, member_shape: tuple[int, ...]):
         self.arr = arr
         self.order = order
         self.member_shape = tuple(member_shape)
         self.shape = (*self.member_shape, *arr.shape[1:])
-        self.dtype = np.dtype(object) if text else np.dtype(arr.dtype)
+        self.dtype = np.dtype(arr.dtype)
 
     def raw(self, key: tuple) -> np.ndarray:
         nm = len(self.member_shape)
@@ -416,17 +440,30 @@ def _lazy(member_array: _MemberArray):
     return indexing.LazilyIndexedArray(Backed(member_array))
 
 
+def _remove(paths: list[pathlib.Path]) -> None:
+    for path in paths:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def _create(path: pathlib.Path, sw, summaries_only: bool):
     """Write the template of ``sw``'s store at ``path`` (replacing any there)."""
     import zarr
 
-    # Removing an old store's files directly: 0.2 s for a 10,000-member store (3,600
-    # files, 500 MB) where zarr's own clearing (``mode="w"``: one asynchronous delete per
-    # key) took 3.2 s (benchmarks/sweep_e2e.py, warm rows).
+    # An old store is renamed aside and its files removed in a thread (0.2-0.3 s for a
+    # 10,000-member store: 3,600 files, 700 MB) while the new one is made; zarr's own
+    # clearing (``mode="w"``: one asynchronous delete per key) took 3.2 s.
+    # (Old stores a killed process left half removed are removed too.)
+    trash = sorted(path.parent.glob(f".{path.name}.old-*"))
     if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
+        trash.append(path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:12]}"))
+        os.replace(path, trash[-1])
     elif path.exists() or path.is_symlink():
         path.unlink()
+    removing = None
+    if trash:
+        # Not a daemon: the interpreter waits for it, so no old store is left behind.
+        removing = threading.Thread(target=_remove, args=(trash,), name="old-store")
+        removing.start()
     group = zarr.open_group(path, mode="w", zarr_format=3)
     rows = _rows(sw)
     c, n = sw.chunk_size, sw.num_save
@@ -499,7 +536,7 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
         "spec": spec_to_json(sw.spec),
     }
     group.attrs.update({**sweep_attrs(sw), _INFO: json.dumps(info)})
-    return group
+    return group, removing
 
 
 def _attach(path: pathlib.Path, sw, summaries_only: bool | None):
@@ -551,7 +588,10 @@ def open_store(
     if resume:
         return _attach(path, sweep, summaries_only)
     summaries_only = bool(summaries_only)
-    return SweepStore(path, sweep, _create(path, sweep, summaries_only), summaries_only)
+    group, removing = _create(path, sweep, summaries_only)
+    store = SweepStore(path, sweep, group, summaries_only)
+    store._removing = removing
+    return store
 
 
 #: ChunkRunners of this worker process, by sweep: compiled once per process.

@@ -134,19 +134,60 @@ class Sweep:
         many worker processes, or the scheduler at that address) that write into
         ``store``.
         """
-        progress = progress or QuietProgressMeter()
-        distributed = workers is not None or scheduler is not None
+        # The dataset at the end needs xarray (and pandas), about 0.8 s to import: in a
+        # thread while the sweep runs, which leaves Python's lock free for most of it.
+        threading.Thread(target=_preload_xarray, daemon=True).start()
         if store is None:
-            if resume or distributed:
+            if resume or workers is not None or scheduler is not None:
                 what = "resume" if resume else "a sweep on Dask"
                 raise SweepError(f"sweep: {what} needs a store (a .zarr path)")
-            return _run(self, progress, _InMemory(self, bool(summaries_only)))
+            sink = _InMemory(self, bool(summaries_only))
+            return sink.finish(*_run(self, progress or QuietProgressMeter(), sink))
+        sink = self.run_to_store(
+            store,
+            progress,
+            resume=resume,
+            summaries_only=summaries_only,
+            workers=workers,
+            scheduler=scheduler,
+        )
+        return sink.dataset()
+
+    def run_to_store(
+        self,
+        store: str | pathlib.Path,
+        progress: AbstractProgressMeter | None = None,
+        *,
+        resume: bool = False,
+        summaries_only: bool | None = False,
+        workers: int | None = None,
+        scheduler: str | None = None,
+    ):
+        """Run the sweep into the zarr store at ``store`` (arguments as `run`) and close
+        it; returns the `SweepStore`, whose ``dataset()`` is what `run` returns. Unlike
+        `run`, nothing here imports xarray: ``summary.csv`` of a large sweep is written
+        from the store (``write_summary_csv``) without it."""
         from ._store import open_store
 
-        sink = open_store(store, self, resume=resume, summaries_only=summaries_only)
-        if distributed:
-            return _run_on_dask(self, progress, sink, workers, scheduler)
-        return _run(self, progress, sink)
+        progress = progress or QuietProgressMeter()
+        distributed = workers is not None or scheduler is not None
+        if distributed or resume:
+            sink = open_store(store, self, resume=resume, summaries_only=summaries_only)
+            if distributed:
+                sink.close(*_run_on_dask(self, progress, sink, workers, scheduler))
+            else:
+                sink.close(*_run(self, progress, sink))
+            return sink
+        # A new store's template is written while the chunk program loads (or compiles):
+        # 0.5 s each for the 10,000-member benchmark, mostly waiting on files and XLA.
+        start = time.perf_counter()
+        runner = ChunkRunner(self)
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            compiling = pool.submit(runner.compile, progress)
+            sink = open_store(store, self, resume=False, summaries_only=summaries_only)
+            t_compile = compiling.result()
+        sink.close(*_run(self, progress, sink, runner, t_compile, start))
+        return sink
 
 
 def _spec_of(base, axes, mode, num_save, chunk_size) -> SweepSpec:
@@ -345,23 +386,27 @@ class _InMemory:
         )
 
 
-def _run(sw: Sweep, progress: AbstractProgressMeter, sink):
+def _preload_xarray() -> None:
+    """Import xarray, and let it look up the array libraries its first `xarray.Variable`
+    checks for: where dask is installed, that imports ``dask.array`` (0.4 s)."""
+    xr = importlib.import_module("xarray")
+    xr.Variable(("member",), np.zeros(1))
+
+
+def _run(sw: Sweep, progress, sink, runner=None, t_compile=None, start=None):
     """Run the chunks ``sink`` has not recorded as done, one at a time, writing each
-    into ``sink`` (a `SweepStore` or `_InMemory`) as it finishes; returns its dataset."""
-    start = time.perf_counter()
+    into ``sink`` (a `SweepStore` or `_InMemory`) as it finishes; returns the run's
+    timing and memory figures (for the sink's ``finish`` or ``close``).
+    ``runner``: a `ChunkRunner` of ``sw`` already compiled (in ``t_compile`` s, the run
+    having started at ``start``)."""
+    start = time.perf_counter() if start is None else start
     chunks = sw.chunks()
     done = sink.done_chunks()
     todo = [ci for ci in range(len(chunks)) if ci not in done]
-    runner = ChunkRunner(sw)
-    t_compile = time.perf_counter()
-    if todo:
-        runner.compile(progress)
-    t_compile = time.perf_counter() - t_compile
+    if runner is None:
+        runner = ChunkRunner(sw)
+        t_compile = runner.compile(progress) if todo else 0.0
 
-    # The dataset at the end needs xarray (and pandas), about 0.8 s to import: imported
-    # in a thread while the chunks run, which leave Python's lock free.
-    preload = threading.Thread(target=importlib.import_module, args=("xarray",), daemon=True)
-    preload.start()
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t_run = time.perf_counter()
     t_write = 0.0
@@ -375,13 +420,19 @@ def _run(sw: Sweep, progress: AbstractProgressMeter, sink):
         sink.write_chunk(ci, index, r)
         return time.perf_counter() - t
 
-    # Chunk i is written in a thread while chunk i + 1 runs: at most two chunks' results
-    # are held, and the solve does not wait for the disk.
+    # Chunk i + 1 is submitted before chunk i is fetched, so the devices do not wait for
+    # the host between chunks (3 % of the kernel's time here), and chunk i is written
+    # in a thread while chunk i + 1 runs: at most three chunks' results are held, and
+    # the solve does not wait for the disk.
     with concurrent.futures.ThreadPoolExecutor(1) as writer:
         pending = None
-        for step, ci in enumerate(todo, start=len(done) + 1):
+        running = runner.submit(chunks[todo[0]]) if todo else None
+        for k, ci in enumerate(todo):
+            step = len(done) + k + 1
             index = chunks[ci]
-            r = runner(index)
+            following = runner.submit(chunks[todo[k + 1]]) if k + 1 < len(todo) else None
+            r = runner.fetch(running)
+            running = following
             if pending is not None:
                 t_write += pending.result()
             pending = writer.submit(write, ci, index, r)
@@ -414,11 +465,12 @@ def _run(sw: Sweep, progress: AbstractProgressMeter, sink):
         "resumed_chunks": len(done),
     }
     timing["total_s"] = time.perf_counter() - start
-    return sink.finish(timing, memory)
+    return timing, memory
 
 
 def _run_on_dask(sw: Sweep, progress, store, workers, scheduler):
-    """Run the chunks ``store`` has not recorded as done as Dask tasks; its dataset."""
+    """Run the chunks ``store`` has not recorded as done as Dask tasks; the run's timing
+    and memory figures."""
     from ._distributed import run_on_dask
 
     start = time.perf_counter()
@@ -431,4 +483,4 @@ def _run_on_dask(sw: Sweep, progress, store, workers, scheduler):
         "chunk_saved_bytes": sw.bytes_per_member * sw.chunk_size,
     }
     timing = {**stats, "resumed_chunks": resumed, "total_s": time.perf_counter() - start}
-    return store.finish(timing, memory)
+    return timing, memory

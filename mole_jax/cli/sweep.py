@@ -117,7 +117,6 @@ def run(args) -> int:
         STORE_NAME,
         dataset_bytes,
         load_sweep,
-        open_store,
         prepare,
         write_netcdf,
     )
@@ -153,30 +152,32 @@ def run(args) -> int:
     options = {
         k: getattr(args, k) for k in ("workers", "scheduler") if getattr(args, k, None) is not None
     }
-    ds = sw.run(
-        progress=meter, store=store, resume=args.resume, summaries_only=summaries_only, **options
+    result = sw.run_to_store(
+        store, meter, resume=args.resume, summaries_only=summaries_only, **options
     )
-    summaries_only = "x" not in ds.variables
+    summaries_only = result.summaries_only
     small = dataset_bytes(sw, summaries_only) < _NETCDF_AUTO_BYTES
     netcdf = small if args.netcdf is None else args.netcdf
     written = [STORE_NAME]
     with output.stage() as stage:
-        if small:
-            ds = ds.load()  # the plots read members one by one: from memory, not the store
-        if netcdf:
-            engine = write_netcdf(ds, stage / "sweep.nc")
-            written.append(f"sweep.nc [{engine}]")
-        # From the store, a block of members at a time: not from a dataset in memory.
-        open_store(store, sw, resume=True, summaries_only=None).write_summary_csv(
-            stage / "summary.csv"
-        )
+        # The dataset (and xarray, 0.8-1.2 s to import) only where a file needs it:
+        # summary.csv is written from the store's per-member variables.
+        if small or netcdf:
+            ds = result.dataset()
+            if small:
+                ds = ds.load()  # the plots read members one by one: from memory
+            if netcdf:
+                engine = write_netcdf(ds, stage / "sweep.nc")
+                written.append(f"sweep.nc [{engine}]")
+        result.write_summary_csv(stage / "summary.csv")
         written.append("summary.csv")
         if not summaries_only and small:
             written.extend(plot_sweep(ds, stage))
 
-    failed = int(ds.attrs["num_failed"])
-    mem = json.loads(ds.attrs["memory"])
-    timing = json.loads(ds.attrs["timing"])
+    attrs = result.attrs
+    failed = int(attrs["num_failed"])
+    mem = json.loads(attrs["memory"])
+    timing = json.loads(attrs["timing"])
     print(f"wrote {output.path}/ ({', '.join(written)})")
     resumed = timing.get("resumed_chunks", 0)
     print(
@@ -190,41 +191,42 @@ def run(args) -> int:
         )
         + (f"; {resumed} chunk(s) were already in the store" if resumed else "")
     )
-    _print_warnings(ds)
+    _print_warnings(result, "sweep.nc" if netcdf else STORE_NAME)
     return 0
 
 
-def _member_label(ds, flat, i: int, keys: list[str]) -> str:
-    """``plan.radius = 100 m, robot.a_over_b = 0.5``: member ``i``'s swept values."""
+def _member_label(values: dict, i: int) -> str:
+    """``plan.radius = 100 m, robot.a_over_b = 0.5``: member ``i``'s swept values
+    (``values``: swept key -> every member's value, `coordinate` form)."""
+    from .._config import BY_NAME
+
     parts = []
-    for k in keys:
-        v = flat[k].values[i]
+    for k, col in values.items():
+        v = col[i]
         v = v.item() if hasattr(v, "item") else v
-        unit = ds[k].attrs.get("units")
+        unit = BY_NAME[k].unit
         unit = f" {unit}" if unit and unit != "1" else ""
         parts.append(f"{k} = {v:.4g}{unit}" if isinstance(v, float) else f"{k} = {v}")
     return ", ".join(parts)
 
 
-def _print_warnings(ds) -> None:
-    """``warning: N member(s) ...`` on stderr, with the first few members' warnings."""
-    if "warnings" not in ds.variables:
-        return
-    import json
+def _print_warnings(result, written: str) -> None:
+    """``warning: N member(s) ...`` on stderr, with the first few members' warnings
+    (``result``: the closed `SweepStore`; all of them are in ``written``, its file)."""
+    from .._sweep import coordinate
 
-    from .._sweep import flat_members
-
-    flat = flat_members(ds[["status", "warnings"]])  # not the trajectories, which may be large
-    texts = [str(w) for w in flat["warnings"].values]
+    texts = [str(w) for w in result.read("warnings")]
     hit = [i for i, w in enumerate(texts) if w]
     if not hit:
         return
-    keys = json.loads(ds.attrs["swept_keys"])
+    spec = result.sweep.spec
+    columns = spec.columns()
+    values = {k: coordinate(columns[k]) for k in spec.axes}
     more = f"; the first {_SHOWN_WARNINGS}" if len(hit) > _SHOWN_WARNINGS else ""
     print(
         f"warning: {len(hit)} member(s) of {len(texts)} have plan warnings (all in "
-        f"sweep.nc, variable 'warnings'){more}:",
+        f"{written}, variable 'warnings'){more}:",
         file=sys.stderr,
     )
     for i in hit[:_SHOWN_WARNINGS]:
-        print(f"  {_member_label(ds, flat, i, keys)}: {texts[i]}", file=sys.stderr)
+        print(f"  {_member_label(values, i)}: {texts[i]}", file=sys.stderr)
