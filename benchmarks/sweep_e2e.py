@@ -3,17 +3,20 @@
     python benchmarks/sweep_e2e.py [--sizes 16,1024,10000] [--out results/sweep_e2e.json]
 
 For each size N, a grid over ``plan.radius`` x ``plan.speed`` (N members; default
-tolerances, 201 saved states) runs through the real command line in a fresh process, twice
-against one empty compilation cache (``MOLE_JAX_CACHE_DIR``): cold (compiling) and warm
-(the persistent cache serving the compile). Wall time is split into prepare, compile,
-solve and write from the sweep's own timing attributes; runs/s end to end is N over the
-whole command's wall time minus the interpreter's import.
+tolerances, 201 saved states) runs through the real command line in fresh processes
+against one compilation cache (``MOLE_JAX_CACHE_DIR``, empty at the start): once cold
+(compiling, unless an earlier size compiled the same chunk) and three times warm (the
+cache serving the compile; the median by wall time is reported, all three are in the
+JSON). Wall time is split into compile, solve and write from the sweep's own timing
+attributes; runs/s end to end is N over the whole command's wall time minus the
+interpreter's import of mole_jax.
 
 The kernel's runs/s is the same members' solve alone, in this process, after warm-up
-(median of 3, `block_until_ready`), and the serial scipy LSODA rate is measured in fresh
-interpreters before and after (the better of the two), at the accuracy-matched
-tolerances of RESULTS.md (both within 1e-5 m of a tight reference: Rodas4P2 rtol 1e-4,
-LSODA rtol 1e-4), on a few members.
+(median of 3), run as the sweep runs them (chunk i + 1 submitted before chunk i's
+results are fetched to the host). The serial scipy LSODA rate is measured in fresh
+interpreters before and after (the better of the two), on 8 members of the same grid
+spread over both axes, at the accuracy-matched tolerances of RESULTS.md (both within
+1e-5 m of a tight reference: Rodas4P2 rtol 1e-4, LSODA rtol 1e-4).
 """
 
 import argparse
@@ -29,6 +32,7 @@ import time
 import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
+WARM_RUNS = 3
 sys.path.insert(0, str(HERE))
 
 
@@ -111,7 +115,7 @@ def kernel_rate(n: int, rtol: float | None) -> float:
     return n / statistics.median(times)
 
 
-def scipy_rate_fresh(k: int = 6) -> float:
+def scipy_rate_fresh(k: int = 8) -> float:
     """`scipy_rate` in a fresh interpreter: the serial baseline as a scipy user runs it,
     not in this process after JAX has run its sweeps (measured here in-process after the
     sweeps: 57 runs/s, against 92 alone)."""
@@ -121,16 +125,25 @@ def scipy_rate_fresh(k: int = 6) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def scipy_rate(k: int = 6) -> float:
+def lsoda_members(k: int, n: int = 10_000) -> list[tuple[float, float]]:
+    """``k`` members of the n-member grid, evenly spaced in member order (radius-major):
+    (radius, speed) pairs spanning both axes, as the sweeps run them."""
+    g = grid(n)
+    radius, speed = np.meshgrid(g["plan.radius"], g["plan.speed"], indexing="ij")
+    picks = np.linspace(0, n - 1, k).round().astype(int)
+    return [(float(radius.flat[i]), float(speed.flat[i])) for i in picks]
+
+
+def scipy_rate(k: int = 8) -> float:
     import scipy_reference as sr
 
-    radii = np.geomspace(30.0, 300.0, k)
+    members = lsoda_members(k)
     times = []
     for _ in range(3):
         start = time.perf_counter()
-        for r in radii:
+        for r, v in members:
             # t_eval None: 121 saves over the plan (the saving costs LSODA nothing).
-            sr.solve_ivp(sr.Params(radius=float(r)), None, method="LSODA", rtol=1e-4, atol=1e-7)
+            sr.solve_ivp(sr.Params(radius=r, speed=v), None, method="LSODA", rtol=1e-4, atol=1e-7)
         times.append(time.perf_counter() - start)
     return k / statistics.median(times)
 
@@ -151,7 +164,10 @@ def main() -> None:
                 f = tmp / f"sweep-{n}-{rtol}.toml"
                 sweep_file(f, n, rtol)
                 cold = run_cli(f, tmp / f"out-{n}-{rtol}", cache)
-                warm = run_cli(f, tmp / f"out-{n}-{rtol}", cache)
+                # The median of three warm runs (by wall time): one run varies by +-5 %.
+                runs = sorted((run_cli(f, tmp / f"out-{n}-{rtol}", cache)
+                               for _ in range(WARM_RUNS)), key=lambda r: r["wall_s"])  # fmt: skip
+                warm = {**runs[len(runs) // 2], "walls_s": [r["wall_s"] for r in runs]}
                 kernel = kernel_rate(n, rtol)
                 e2e = n / (warm["wall_s"] - result["import_s"])
                 row = {"members": n, "rtol": rtol or 1e-6, "cold": cold, "warm": warm,

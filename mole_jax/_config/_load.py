@@ -355,16 +355,21 @@ def _load(raw: dict, overrides: dict[str, list] | None, label: str):
     else:
         v = {k: a[0] for k, a in v.items()}
         build = _build_one
-    model, sc = build(structure, v)
+    model, sc, lengths = build(structure, v)
     if given.present("drive.thrust_bar") or given.present("drive.torque_bar"):
         v = _drive_bars(given, v, sc, batched)
-        model, sc = build(structure, v)
-    return _finish(raw, given, structure, name, label, v, model, sc, size, batched)
+        model, sc, lengths = build(structure, v)
+    return _finish(raw, given, structure, name, label, v, model, sc, lengths, size, batched)
 
 
 def _model_and_scales(structure: Structure, v: dict):
+    """The model, its `scales` and, where it tracks a plan, the plan's length (m) and
+    duration (s): computed here, in the one compiled program, not by eager operations
+    that would each compile on first use."""
     model = build_model(structure, v)
-    return model, scales(model)
+    plan = model.driver.plan if structure.tracking else None
+    lengths = None if plan is None else (plan.length, plan.duration)
+    return model, scales(model), lengths
 
 
 # One compiled program builds the model (a few dozen small eager ops would each compile
@@ -376,12 +381,6 @@ _build_one = jax.jit(_model_and_scales, static_argnums=0)
 @functools.partial(jax.jit, static_argnums=0)
 def _build_batch(structure: Structure, v: dict):
     return jax.vmap(functools.partial(_model_and_scales, structure))(v)
-
-
-@jax.jit
-@jax.vmap
-def _plan_lengths(model):
-    return model.driver.plan.length, model.driver.plan.duration
 
 
 def _drive_bars(given: _Given, v: dict, sc, batched: bool) -> dict:
@@ -412,15 +411,11 @@ def _drive_bars(given: _Given, v: dict, sc, batched: bool) -> dict:
     return v
 
 
-def _finish(raw, given, structure, name, label, v, model, sc, size, batched):
+def _finish(raw, given, structure, name, label, v, model, sc, lengths, size, batched):
     solver_t = raw.get("solver", {})
     tracking = structure.tracking
     if tracking:
-        if batched:
-            path_length, duration = map(np.asarray, _plan_lengths(model))
-        else:
-            plan = model.driver.plan
-            path_length, duration = np.asarray(plan.length), np.asarray(plan.duration)
+        path_length, duration = map(np.asarray, lengths)
         if given.present("plan.duration"):
             duration = np.broadcast_to(v["plan.duration"], np.shape(duration))
         warnings = _plan_warnings(v, size, batched)
