@@ -24,10 +24,21 @@ cost about 75 ms of Python each (3 s for 10,000 members, in a thread that compet
 the solve for the cores); written directly, a few ms. A store whose arrays are encoded
 otherwise (an older template, compressed summaries) is written through zarr as before.
 
-`SweepStore.finish` returns the `xarray.Dataset` the in-memory sweep gives (one
-dimension per swept key for a grid; variables, units and attributes alike), its member
-variables read lazily from the store (rows put back in member order, and reshaped to the
-grid), so opening a store of a million members reads nothing until asked.
+**Closing.** `SweepStore.close` records the run's timing and memory once every chunk is
+flagged, and consolidates the metadata; it needs no xarray, nor does
+`SweepStore.write_summary_csv`, so the command line writes a large sweep's
+``summary.csv`` without importing it (0.8-1.2 s with pandas and dask). The per-member
+variables (a few numbers and two strings a member) of the chunks this process wrote are
+also held in memory (`SweepStore.read`): the end of a run reads nothing back from the
+chunk files. `SweepStore.dataset` returns the `xarray.Dataset` the in-memory sweep gives
+(one dimension per swept key for a grid; variables, units and attributes alike), those
+per-member variables in memory and the trajectories read lazily from the store (rows put
+back in member order, and reshaped to the grid), so opening a store of a million members
+reads no trajectory until asked. `SweepStore.finish` is `close`, then `dataset`.
+
+**Replacing a store.** A new store's path is cleared by renaming the old store aside
+(``.sweep.zarr.old-*``) and removing it in a thread while the new template is written;
+``close`` waits for it, and the next store made there removes one a killed process left.
 """
 
 import asyncio
