@@ -19,6 +19,12 @@ from ._rosenbrock import Rodas4P2
 DEFAULT_MAX_STEPS = 16_384
 
 
+#: A driver's jump within this many ulps (relative to the run's end ``t1``) of ``t1`` is
+#: taken as the end of the run (`_solve`): the host and the trace compute a plan's end
+#: from the same numbers in different orders, a few ulps apart at most.
+_END_ULPS = 64
+
+
 class SimulationError(RuntimeError):
     """A run that the solver could not finish (step budget, non-finite state, ...)."""
 
@@ -152,17 +158,31 @@ def _solve(
     t1 = ts[-1]
     prepared = model.prepare()
     invalid = _input_error(model)
+    jumps = model.driver.jump_times()
+    t_last = t1
+    if jumps is not None:
+        # A jump within rounding of t1 is the run's end, not a jump: a run that lasts
+        # as long as its plan (t1 computed on the host, the plan's end in the trace)
+        # often ends an ulp or two past the plan's end. The last segment is (start, end]
+        # (`Plan.state`, closed="right"), so the final stages must see it, not the plan
+        # at rest: evaluated an ulp past the end, a last step ending on t1 sees the rate
+        # jump, is rejected, and the solver creeps up to t1 in ever shorter steps (122
+        # steps instead of 54 at rtol 1e-4 for a Table 2 member), or, where the step is
+        # accepted, it carries an O(h) error in the final state.
+        at_end = jnp.abs(jumps - t1) <= _END_ULPS * jnp.finfo(ts.dtype).eps * jnp.abs(t1)
+        # Where the run ends is a discrete choice, as the step controller's jumps are:
+        # no derivative flows through it.
+        t_last = jax.lax.stop_gradient(jnp.min(jnp.where(at_end, jnp.minimum(jumps, t1), t1)))
 
     def vector_field(t, z, args):
         # A stage time t0 + c h with c = 1 can round one ulp past t1.
-        dz = prepared.vector_field(jnp.minimum(t, t1), z, args)
+        dz = prepared.vector_field(jnp.minimum(t, t_last), z, args)
         # A run with invalid input is not integrated: with dz = 0 it takes a few steps,
         # not its (maybe NaN or unbounded) dynamics' step budget; its code says why.
         return jnp.where(invalid == 0, dz, jnp.zeros_like(dz))
 
     term = diffrax.ODETerm(vector_field)
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
-    jumps = model.driver.jump_times()
     if jumps is not None:
         # The solver steps to the float below each jump J and restarts from the float
         # above it; the dynamics take the plan as (start, end] segments (`Plan.state`,
@@ -170,7 +190,7 @@ def _solve(
         # J, sees the old segment and the step after it the new one. (Without this, a
         # step that sees the jump is rejected and the solver creeps up to it in ~30
         # shrinking steps.) A jump at or before t0, or at or after t1, is no jump here.
-        inside = (jumps > 0) & (jumps < t1)
+        inside = (jumps > 0) & (jumps < t1) & ~at_end
         jumps = jnp.where(inside, jumps, 2 * t1 + 1)
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
     y0 = model.initial_state()

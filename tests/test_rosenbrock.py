@@ -179,3 +179,26 @@ def test_jumps_cost_no_creeping():
                       mj.SolverConfig(rtol=1e-4, atol=1e-7))  # fmt: skip
     assert int(sol.num_steps) < 70, int(sol.num_steps)
     assert int(sol.num_rejected_steps) < 20, int(sol.num_rejected_steps)
+
+
+def test_a_run_that_ends_ulps_past_its_plan_still_sees_the_plan():
+    """A run's end ``t1`` is computed on the host, the plan's end ``J`` (a jump of the
+    planned rate to 0) in the trace: they may differ by an ulp or two. The final stages
+    must see the plan's last segment, ``(start, J]``, wherever ``t1`` rounds: evaluated
+    at rest, the last step sees the jump, is rejected, and the solver creeps up to ``t1``
+    (120 steps instead of 52 for the Table 2 run at rtol 1e-4, one ulp past ``J``)."""
+    cfg = mj.load_run({})
+    config = mj.SolverConfig(rtol=1e-4, atol=1e-7)
+    runs = []
+    for ulps in (-1, 0, 1, 3):
+        t1 = float(cfg.duration)
+        for _ in range(abs(ulps)):
+            t1 = float(np.nextafter(t1, np.inf if ulps > 0 else 0.0))
+        ts = np.linspace(0.0, t1, 121)
+        ts[-1] = t1
+        sol = mj.simulate(cfg.model, ts, config)
+        runs.append((int(sol.num_steps), np.asarray(sol.ys[-1])))
+    steps = [s for s, _ in runs]
+    assert steps == [steps[0]] * len(steps) and steps[0] < 70, steps
+    for _, y in runs[1:]:
+        np.testing.assert_allclose(y, runs[0][1], rtol=1e-9, atol=1e-12)
