@@ -30,6 +30,7 @@ import importlib
 import math
 import pathlib
 import resource
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -238,6 +239,12 @@ def prepare(
         raise SweepError(f"sweep: order must be one of {ORDERS}, got {order!r}")
     spec = _spec_of(base, axes, mode, num_save, chunk_size)
     check_spec(spec)
+    # Loading the chunk program initialises JAX's LAPACK kernels, which imports
+    # scipy.linalg (jax.export does so for any exported program on CPU): 0.13 s alone,
+    # 0.3 s where it competes with the store's template. In a thread from here, it is
+    # done while the members are validated.
+    if "scipy.linalg.cython_lapack" not in sys.modules:
+        threading.Thread(target=_preload_lapack, daemon=True).start()
     try:
         members = load_members(spec.base, spec.columns(), name="sweep")
     except MemberError as e:
@@ -384,6 +391,11 @@ class _InMemory:
             timing,
             summaries_only=self.summaries_only,
         )
+
+
+def _preload_lapack() -> None:
+    """Import what JAX's CPU LAPACK kernels load on first use (see `prepare`)."""
+    importlib.import_module("scipy.linalg.cython_lapack")
 
 
 def _preload_xarray() -> None:
