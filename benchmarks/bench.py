@@ -479,10 +479,13 @@ def section_gradient(ctx: dict, quick: bool) -> dict:
 
     def costs(solver_name, rtol):
         adjoints = {}
-        for adjoint_name, adjoint in (
+        choices = (
             ("recursive_checkpoint", diffrax.RecursiveCheckpointAdjoint()),
             ("forward_mode", diffrax.ForwardMode()),
-        ):
+        )
+        # Quick mode: forward mode alone, whose gradient compiles in about half the time
+        # of reverse mode's (RESULTS.md, section 3).
+        for adjoint_name, adjoint in choices[1:] if quick else choices:
             config = mole_jax.SolverConfig(
                 solver=mole_jax.SOLVERS[solver_name](), rtol=rtol, atol=rtol * ATOL_RATIO,
                 adjoint=adjoint,
@@ -518,8 +521,6 @@ def section_gradient(ctx: dict, quick: bool) -> dict:
             print(
                 f"  gradient {solver_name} ({adjoint_name}): ratio {entry['ratio']:.2f}", flush=True
             )
-            if quick:
-                break
         return adjoints
 
     out["adjoints"] = costs(solver_name, rtol)

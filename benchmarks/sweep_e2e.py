@@ -81,10 +81,16 @@ def _timing(out: pathlib.Path) -> dict:
     return {k: v for k, v in json.loads(ds.attrs["timing"]).items()}
 
 
-def import_time() -> float:
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import mole_jax"], check=True)
-    return time.perf_counter() - start
+def import_time(runs: int = 5) -> float:
+    """Wall time of a process that only imports mole_jax (start, import, exit): the
+    median of ``runs`` (one varies by +-0.2 s on the shared machine, which alone moves
+    the 10,000-member ratio by 3 %)."""
+    walls = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import mole_jax"], check=True)
+        walls.append(time.perf_counter() - start)
+    return statistics.median(walls)
 
 
 def kernel_rate(n: int, rtol: float | None) -> float:

@@ -23,16 +23,15 @@ steps grow long. Hence, per member:
 
 **Why it is not the default** (``order="given"`` is). Measured on the 10,000-member grid of
 ``benchmarks/sweep_e2e.py`` (``plan.radius`` 30-300 m x ``plan.speed`` 2-10 mm/s, default
-tolerances): the steps (177-393) depend on the radius in bumps (particular radii need about
-380 steps, their neighbours 220: how the plan's segment changes fall against the saves and
-the controller's transients), which no cheap formula ranks (Spearman 0.53 for the estimate
-above; a pilot solve at ``rtol = 1e-2`` ranks them at 0.13). Lockstep efficiency (member
-steps over what the per-device loops ran), computed from the members' steps: 0.91 in the
-grid's own order, whose neighbours share a radius; 0.60 sorted by the estimate, the same
-as a random order (0.59); 0.98 sorted by the true steps. The sweep's own
-``lockstep_efficiency`` (the loops' actual steps, padding included) reads 0.83 and 0.60.
-A grid's neighbours are alike, so its own order is the better default; ``"cost"`` stays
-for member lists with no such order.
+tolerances): the members take 177-238 steps, and the grid's own order packs them best.
+Lockstep efficiency (member steps over what the per-device loops ran), computed from the
+members' steps: 0.946 in the grid's own order, whose neighbours share a radius (the
+sweep's own ``lockstep_efficiency`` reads the same); 0.903 sorted by the estimate above
+(Spearman 0.63 against the steps), 0.887 in a random order, 0.972 sorted by the true
+steps. (Before runs that end with their plan stopped creeping up to their end,
+`mole_jax.solve`, some radii took up to 393 steps against their neighbours' 220: 0.91 in
+the grid's order, 0.60 by the estimate.) A grid's neighbours are alike, so its own order
+is the better default; ``"cost"`` stays for member lists with no such order.
 """
 
 import numpy as np
