@@ -181,6 +181,15 @@ def test_jumps_cost_no_creeping():
     assert int(sol.num_rejected_steps) < 20, int(sol.num_rejected_steps)
 
 
+def _ending_ulps_past(duration, ulps):
+    t1 = float(duration)
+    for _ in range(abs(ulps)):
+        t1 = float(np.nextafter(t1, np.inf if ulps > 0 else 0.0))
+    ts = np.linspace(0.0, t1, 121)
+    ts[-1] = t1
+    return ts
+
+
 def test_a_run_that_ends_ulps_past_its_plan_still_sees_the_plan():
     """A run's end ``t1`` is computed on the host, the plan's end ``J`` (a jump of the
     planned rate to 0) in the trace: they may differ by an ulp or two. The final stages
@@ -191,14 +200,24 @@ def test_a_run_that_ends_ulps_past_its_plan_still_sees_the_plan():
     config = mj.SolverConfig(rtol=1e-4, atol=1e-7)
     runs = []
     for ulps in (-1, 0, 1, 3):
-        t1 = float(cfg.duration)
-        for _ in range(abs(ulps)):
-            t1 = float(np.nextafter(t1, np.inf if ulps > 0 else 0.0))
-        ts = np.linspace(0.0, t1, 121)
-        ts[-1] = t1
-        sol = mj.simulate(cfg.model, ts, config)
+        sol = mj.simulate(cfg.model, _ending_ulps_past(cfg.duration, ulps), config)
         runs.append((int(sol.num_steps), np.asarray(sol.ys[-1])))
     steps = [s for s, _ in runs]
     assert steps == [steps[0]] * len(steps) and steps[0] < 70, steps
     for _, y in runs[1:]:
         np.testing.assert_allclose(y, runs[0][1], rtol=1e-9, atol=1e-12)
+
+
+def test_a_run_that_ends_ulps_past_its_plan_is_accurate():
+    """Where the last step over the plan's end is accepted rather than rejected, seeing
+    the plan at rest cost accuracy instead of steps: for this member, 2.8e-4 m off a
+    tight run at rtol 1e-4 (the accuracy target of benchmarks/RESULTS.md is 1e-5 m),
+    1.9e-6 m when the run sees the plan's last segment."""
+    cfg = mj.load_run({"plan": {"radius": 50.0, "speed": 0.0029}})
+    tight = mj.simulate(cfg.model, _ending_ulps_past(cfg.duration, 0),
+                        mj.SolverConfig(rtol=1e-10, atol=1e-13))  # fmt: skip
+    for ulps in (0, 1, 3):
+        ts = _ending_ulps_past(cfg.duration, ulps)
+        sol = mj.simulate(cfg.model, ts, mj.SolverConfig(rtol=1e-4, atol=1e-7))
+        error = np.hypot(*(np.asarray(sol.ys[:, :2]) - np.asarray(tight.ys[:, :2])).T)
+        assert np.max(error) < 1e-5, (ulps, np.max(error))

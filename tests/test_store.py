@@ -272,7 +272,7 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
         assert time.monotonic() < deadline, "no chunk was marked done"
         time.sleep(0.002)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.communicate()  # waits, and closes the pipes
     sw = _sweep.prepare(_sweep.load_sweep(f))
     done = _sweep.open_store(out / _sweep.STORE_NAME, sw, resume=True).done_chunks()
     assert 1 <= len(done) < sw.num_chunks, done
