@@ -20,6 +20,10 @@ the same structure, or a Dask worker) loads the executable instead of compiling 
 - **Safety.** The key covers the program, the compile options, the backend and the
   jax/jaxlib versions: a stale entry is never used for a changed program. Deleting the
   directory is always safe.
+- **mole_jax's own files.** `mole_jax._program` keeps, in ``exported/`` and
+  ``executables/`` of the same directory, the traced form and the compiled executable of
+  mole_jax's big programs (a sweep's chunk, the calibration's Jacobian), so that a
+  second process skips tracing and lowering too (see that module).
 
 **Host callbacks.** JAX does not cache an executable that calls back into Python, and
 equinox's runtime checks (``eqx.error_if``, used by diffrax and lineax for their input

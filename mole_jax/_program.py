@@ -24,6 +24,20 @@ that:
   atomically (temporary name, then rename), so concurrent processes (Dask workers) can
   share the directory. Deleting it is always safe.
 
+**Executables.** Loading an export still costs its lowering (parsing the exported
+module, wrapping it in a new one, hashing that for XLA's cache: 0.45 s of the 0.8 s a
+warm 10,000-member sweep spent loading its chunk program on the 2-core machine). So where
+XLA compiled a program afresh in this process, `compile_cached` also keeps the compiled
+executable itself (``jax.experimental.serialize_executable``) in ``<cache>/executables/``,
+under the export's key plus what the executable is built for (jaxlib, the backend's
+platform version, the devices, the CPU's model and feature flags), and a later process
+loads that, with neither tracing nor lowering. An executable that XLA served from JAX's
+persistent cache is not kept: re-serialised, it loses functions of its code (running the
+copy fails with "Function ... not found"), so a fresh compile is recognised by JAX's own
+monitoring event for cache hits, counted per thread (`_HITS`). A file that fails to load
+is ignored (the export path runs, as without it). These files are pickles that run code
+when loaded, like JAX's cache entries: the cache folder is trusted as the user's own.
+
 A program that cannot be exported (one that calls back into Python) is traced in every
 process, as a plain ``jax.jit`` would be.
 
@@ -42,6 +56,8 @@ import hashlib
 import importlib.metadata
 import os
 import pathlib
+import pickle
+import platform
 import tempfile
 import threading
 from collections.abc import Callable
@@ -53,11 +69,38 @@ import jax
 _PACKAGES = ("jax", "jaxlib", "diffrax", "equinox", "lineax")
 #: Held while tracing and lowering (not while XLA compiles): see the module docstring.
 _TRACING = threading.Lock()
+#: Per thread: how often JAX's persistent cache served a compile (``_HITS.n``), so that
+#: `compile_cached` knows a fresh executable from one read back from that cache.
+_HITS = threading.local()
+
+
+def _count_hits(event: str, *args, **kwargs) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _HITS.n = getattr(_HITS, "n", 0) + 1
+
+
+jax.monitoring.register_event_listener(_count_hits)
+
+
+_ENVIRONMENT_LOCK = threading.Lock()
+
+
+def _environment_key() -> str:
+    """What, besides the program's own structure, decides what tracing produces (computed
+    once per process: a caller while another thread computes it waits for that result).
+    Reading and hashing mole_jax's sources is 0.2 s on the 2-core machine, so a sweep
+    starts it in a thread while its members are validated (`prefetch_keys`)."""
+    with _ENVIRONMENT_LOCK:
+        return _environment_key_uncached()
+
+
+def prefetch_keys() -> None:
+    """Compute `_environment_key` in a daemon thread (for a compile soon to come)."""
+    threading.Thread(target=_environment_key, name="mole_jax-keys", daemon=True).start()
 
 
 @functools.cache
-def _environment_key() -> str:
-    """What, besides the program's own structure, decides what tracing produces."""
+def _environment_key_uncached() -> str:
     root = pathlib.Path(__file__).resolve().parent
     digest = hashlib.sha256()
     for path in sorted(root.rglob("*.py")):
@@ -84,6 +127,57 @@ def _export_dir() -> pathlib.Path | None:
     return None if not cache else pathlib.Path(cache) / "exported"
 
 
+def _executable_dir() -> pathlib.Path | None:
+    folder = _export_dir()
+    return None if folder is None else folder.parent / "executables"
+
+
+@functools.cache
+def _cpu_key() -> str:
+    """The CPU an executable is built for: its model and feature flags (Linux), else what
+    `platform` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            lines = f.read().split("\n\n")[0].splitlines()
+        wanted = ("model name", "flags", "Features", "CPU implementer", "CPU part")
+        found = [line for line in lines if line.split(":")[0].strip() in wanted]
+        if found:
+            return "|".join(found)
+    except OSError:
+        pass
+    return f"{platform.machine()}|{platform.processor()}"
+
+
+def _machine_key(devices) -> str:
+    """What a compiled executable depends on beyond its program: see the module
+    docstring."""
+    client = devices[0].client
+    return "|".join([client.platform, client.platform_version, _cpu_key(),
+                     repr([(d.platform, d.id) for d in devices])])  # fmt: skip
+
+
+def _key(description: list[str], specs) -> str:
+    text = "\n".join([*description, _environment_key(), repr(specs)])
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def _write_atomically(path: pathlib.Path, data: bytes) -> None:
+    """``data`` into ``path`` by a temporary file renamed over it (concurrent processes
+    never see half a file); nothing where the folder is read-only."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except OSError:
+        pass  # a read-only cache: this process still runs what it compiled
+
+
 class Program:
     """``fn(*args)`` compiled once per structure of ``args`` (see the module docstring).
 
@@ -99,7 +193,8 @@ class Program:
         self.name = name
         self.compiler_options = dict(compiler_options or {})
         self.compilations = 0  # compiles in this process (new structures)
-        self.loaded = 0  # of which were exported by an earlier process (no tracing)
+        self.loaded = 0  # of which an earlier process traced (an export or executable)
+        self.executables = 0  # of which an earlier process compiled (an executable)
         self._compiled: dict[Any, Callable] = {}
         self._locks: dict[Any, threading.Lock] = {}  # one per structure being compiled
         self._lock = threading.Lock()  # guards the two dicts
@@ -140,25 +235,19 @@ class Program:
             return self.fn(*eqx.combine(jax.tree.unflatten(treedef, dyn_leaves), static_tree))
 
         specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
-        with _TRACING:
-            exported = self._exported(flat, specs, treedef, static_tree)
-            call = flat if exported is None else exported.call
-            lowered = jax.jit(call).lower(*specs)
-        executable = lowered.compile(self.compiler_options or None)
-        self.compilations += 1
-        return executable
-
-    def _exported(self, flat, specs, treedef, static_tree):
-        """The exported program (`exported`), keyed by this function and structure."""
         description = [
             f"{self.fn.__module__}.{self.fn.__qualname__}",
             str(treedef),
             repr(jax.tree.flatten(static_tree)),
-            repr(sorted(self.compiler_options.items())),
         ]
-        found, loaded = exported(jax.jit(flat), specs, self.name, description)
-        self.loaded += loaded
-        return found
+        executable, source = compile_cached(
+            jax.jit(flat), specs, self.name, description, jax.devices()[:1],
+            self.compiler_options,
+        )  # fmt: skip
+        self.compilations += 1
+        self.loaded += source != "traced"
+        self.executables += source == "executable"
+        return executable
 
 
 def exported(jitted, specs, name: str, description: list[str]):
@@ -171,9 +260,7 @@ def exported(jitted, specs, name: str, description: list[str]):
     folder = _export_dir()
     if folder is None:
         return None, False
-    text = "\n".join([*description, _environment_key(), repr(specs)])
-    key = hashlib.sha256(text.encode()).hexdigest()[:32]
-    path = folder / f"{name}-{key}.jaxexport"
+    path = folder / f"{name}-{_key(description, specs)}.jaxexport"
     if path.exists():
         try:
             return jax.export.deserialize(bytearray(path.read_bytes())), True
@@ -184,12 +271,50 @@ def exported(jitted, specs, name: str, description: list[str]):
         data = found.serialize()
     except Exception:  # noqa: BLE001 (not exportable, e.g. a host callback)
         return None, False
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=path.name, suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except OSError:
-        pass  # a read-only cache: this process still runs what it traced
+    _write_atomically(path, data)
     return found, False
+
+
+def compile_cached(jitted, specs, name: str, description: list[str], devices,
+                   compiler_options: dict | None = None):  # fmt: skip
+    """``jitted`` compiled for ``specs`` (as `exported`) on ``devices`` (those of the
+    specs' shardings, in order), by the cheapest way the cache allows: the executable an
+    earlier process kept, else the export lowered and compiled (XLA's compile served by
+    JAX's persistent cache where it can), else traced. Returns ``(compiled, source)``,
+    ``source`` one of ``"executable"``, ``"exported"`` (an earlier process traced it) or
+    ``"traced"``. See the module docstring, "Executables"."""
+    devices = list(devices)
+    folder = _executable_dir()
+    path = None
+    if folder is not None:
+        key = _key([*description, repr(sorted((compiler_options or {}).items())),
+                    _machine_key(devices)], specs)  # fmt: skip
+        path = folder / f"{name}-{key}.xlaexec"
+        if path.exists():
+            try:
+                from jax.experimental import serialize_executable
+
+                payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+                compiled = serialize_executable.deserialize_and_load(
+                    payload, in_tree, out_tree, backend=devices[0].client,
+                    execution_devices=devices,
+                )  # fmt: skip
+                return compiled, "executable"
+            except Exception:  # noqa: BLE001 (damaged, or not for this jaxlib: compile)
+                pass
+    with _TRACING:
+        found, loaded = exported(jitted, specs, name, description)
+        call = jitted if found is None else jax.jit(found.call)
+        lowered = call.lower(*specs)
+    hits = getattr(_HITS, "n", 0)
+    compiled = lowered.compile(compiler_options or None)
+    if path is not None and found is not None and getattr(_HITS, "n", 0) == hits:
+        try:
+            from jax.experimental import serialize_executable
+
+            data = pickle.dumps(serialize_executable.serialize(compiled))
+        except Exception:  # noqa: BLE001 (not serialisable on this backend: no file)
+            data = None
+        if data is not None:
+            _write_atomically(path, data)
+    return compiled, "exported" if loaded else "traced"

@@ -1,6 +1,6 @@
 """`mole_jax._program.Program`: compiled once per structure (new values do not
-recompile), exported beside the persistent cache so a second process skips tracing, and
-never reusing an export whose key differs.
+recompile), exported beside the persistent cache and kept as a compiled executable so a
+second process skips tracing and lowering, and never reusing a file whose key differs.
 
 The cross-process tests run real subprocesses (the cache is set up when mole_jax is
 imported) on a small function of an equinox module; whether a process traced is read
@@ -41,32 +41,71 @@ def g(x, poly):
     return f(x, poly)
 prog.fn = g
 out = prog(jnp.arange(3.0), Poly(jnp.array([1.0, 2.0]), power))
-print(json.dumps({"out": [float(v) for v in out], "loaded": prog.loaded, "traced": len(traced)}))
+print(json.dumps({"out": [float(v) for v in out], "loaded": prog.loaded, "traced": len(traced),
+                  "executables": prog.executables}))
 """
 
 
 def _run(tmp_path: pathlib.Path, power: int) -> dict:
-    env = {**os.environ, "MOLE_JAX_CACHE_DIR": str(tmp_path / "cache"), "JAX_ENABLE_X64": "1"}
+    # Every compile into JAX's cache, however short: so that a later process's compile of
+    # an export is served from it, as a real solve's is.
+    env = {**os.environ, "MOLE_JAX_CACHE_DIR": str(tmp_path / "cache"), "JAX_ENABLE_X64": "1",
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}  # fmt: skip
     done = subprocess.run([sys.executable, "-c", SCRIPT, str(power)], env=env,
                           capture_output=True, text=True, check=True)  # fmt: skip
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def test_second_process_loads_the_export_instead_of_tracing(tmp_path):
+def test_second_process_loads_the_executable_instead_of_tracing(tmp_path):
     first = _run(tmp_path, 2)
-    assert first["loaded"] == 0 and first["traced"] == 1
+    assert first["loaded"] == 0 and first["traced"] == 1 and first["executables"] == 0
     exported = list((tmp_path / "cache" / "exported").glob("test-poly-*.jaxexport"))
     assert len(exported) == 1 and not list(exported[0].parent.glob("*.tmp"))
+    kept = list((tmp_path / "cache" / "executables").glob("test-poly-*.xlaexec"))
+    assert len(kept) == 1 and not list(kept[0].parent.glob("*.tmp"))
     second = _run(tmp_path, 2)
-    assert second["loaded"] == 1 and second["traced"] == 0
+    assert second["loaded"] == 1 and second["executables"] == 1 and second["traced"] == 0
     assert second["out"] == first["out"] == [0.0, 3.0, 12.0]
     # Another structure (a static field's value) is another key: traced, not reused.
     third = _run(tmp_path, 3)
     assert third["loaded"] == 0 and third["traced"] == 1 and third["out"] == [0.0, 3.0, 24.0]
-    # A damaged export is traced afresh (and replaced), never trusted.
-    exported[0].write_bytes(b"not an export")
+    # A damaged executable is not trusted: the export is lowered and compiled instead.
+    # That compile is served by JAX's cache, and an executable read back from JAX's cache
+    # is not kept (re-serialised, it may lack functions of its code), so the damaged
+    # file stays until a fresh compile replaces it.
+    kept[0].write_bytes(b"not an executable")
     fourth = _run(tmp_path, 2)
-    assert fourth["loaded"] == 0 and fourth["out"] == first["out"]
+    assert fourth["loaded"] == 1 and fourth["executables"] == 0 and fourth["traced"] == 0
+    assert fourth["out"] == first["out"]
+    assert kept[0].read_bytes() == b"not an executable"
+    # A damaged export too: traced afresh (and replaced), never trusted.
+    exported[0].write_bytes(b"not an export")
+    fifth = _run(tmp_path, 2)
+    assert fifth["loaded"] == 0 and fifth["traced"] == 1 and fifth["out"] == first["out"]
+
+
+def test_a_compile_from_jaxs_cache_is_told_from_a_fresh_one(tmp_path):
+    """`_program._HITS` counts, in the compiling thread, the compiles JAX's persistent
+    cache served: none for a fresh compile, one for the same program compiled again in
+    a second process (the case where `compile_cached` must not keep the executable)."""
+    code = (
+        "import jax, jax.numpy as jnp, mole_jax; from mole_jax import _program\n"
+        "f = jax.jit(lambda x: jnp.sin(x) * 3.0 + x)\n"
+        "lowered = f.lower(jax.ShapeDtypeStruct((7,), jnp.float32))\n"
+        "before = getattr(_program._HITS, 'n', 0)\n"
+        "lowered.compile()\n"
+        "print(getattr(_program._HITS, 'n', 0) - before)\n"
+    )
+    env = {**os.environ, "MOLE_JAX_CACHE_DIR": str(tmp_path / "cache"),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}  # fmt: skip
+
+    def hits():
+        done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                              text=True, check=True)  # fmt: skip
+        return int(done.stdout.strip().splitlines()[-1])
+
+    assert hits() == 0
+    assert hits() == 1
 
 
 class _Scale(eqx.Module):
@@ -137,10 +176,10 @@ num_save = 5
 """
 
 
-def test_a_sweeps_chunk_program_is_exported_once_and_reused(tmp_path):
+def test_a_sweeps_chunk_program_is_kept_once_and_reused(tmp_path):
     # Two `mole-jax sweep` processes on one cache: the first exports the traced chunk
-    # program, the second loads it (the file is not written again) and gets the same
-    # results.
+    # program and keeps its compiled executable, the second loads that (neither file is
+    # written again) and gets the same results.
     (tmp_path / "sweep.toml").write_text(SWEEP)
     env = {**os.environ, "MOLE_JAX_CACHE_DIR": str(tmp_path / "cache")}
 
@@ -153,7 +192,15 @@ def test_a_sweeps_chunk_program_is_exported_once_and_reused(tmp_path):
 
     first = sweep("a")
     (path,) = (tmp_path / "cache" / "exported").glob("sweep-chunk-*.jaxexport")
-    stamp = path.stat().st_mtime_ns
+    (kept,) = (tmp_path / "cache" / "executables").glob("sweep-chunk-*.xlaexec")
+    stamps = path.stat().st_mtime_ns, kept.stat().st_mtime_ns
     second = sweep("b")
-    assert path.stat().st_mtime_ns == stamp
+    assert (path.stat().st_mtime_ns, kept.stat().st_mtime_ns) == stamps
     assert second == first
+    # The second process ran the first one's compiled executable (no tracing, no
+    # lowering); the first traced.
+    programs = []
+    for out in ("a", "b"):
+        attrs = json.loads((tmp_path / out / "sweep.zarr" / "zarr.json").read_text())
+        programs.append(json.loads(attrs["attributes"]["timing"])["program"])
+    assert programs == ["traced", "executable"]

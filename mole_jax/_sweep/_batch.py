@@ -32,7 +32,7 @@ import jax
 import numpy as np
 
 from .._outputs import outputs
-from .._program import exported
+from .._program import compile_cached
 from .._progress import AbstractProgressMeter
 from .._simulate import SolverConfig, solve
 
@@ -186,6 +186,9 @@ class ChunkRunner:
         self._atol = np.asarray(members.atol, dtype=float)
         self.memory: dict = {}
         self.loaded = False  # whether the traced program came from an earlier process
+        #: how `compile` got the program: "executable", "exported" or "traced"
+        #: (`_program.compile_cached`), or None (not compiled by this runner)
+        self.source: str | None = None
 
     def _description(self) -> list[str]:
         """What identifies the chunk program beyond its arguments' shapes: the model's
@@ -240,12 +243,14 @@ class ChunkRunner:
                 def flat(*dyn):  # flat arguments: an export keeps no equinox modules
                     return self._fn(jax.tree.unflatten(treedef, dyn))
 
-                # The traced chunk program, from an earlier process where it exported it
-                # (`_program.exported`: tracing is ~3 s of a warm sweep's start).
-                found, self.loaded = exported(jax.jit(flat), specs, "sweep-chunk",
-                                              [*self._description(), str(treedef)])  # fmt: skip
-                call = jax.jit(flat if found is None else found.call)
-                compiled = call.lower(*leaves).compile()
+                # The compiled (or traced) chunk program of an earlier process where it
+                # kept it (`_program.compile_cached`: tracing is ~3 s of a warm sweep's
+                # start, lowering an export 0.45 s).
+                compiled, self.source = compile_cached(
+                    jax.jit(flat), specs, "sweep-chunk", [*self._description(), str(treedef)],
+                    sw.devices,
+                )  # fmt: skip
+                self.loaded = self.source != "traced"
                 self._treedef = treedef
                 _COMPILED[self.key] = (compiled, _memory(compiled))
         else:

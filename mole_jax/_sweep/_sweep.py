@@ -49,6 +49,7 @@ from .._config import (
     with_values,
 )
 from .._dynamics import N_STATE
+from .._program import prefetch_keys
 from .._progress import AbstractProgressMeter, QuietProgressMeter, TextProgressMeter
 from ._batch import ChunkRunner
 from ._dataset import COLUMNS, chunk_summaries, dataset
@@ -245,6 +246,8 @@ def prepare(
     # done while the members are validated.
     if "scipy.linalg.cython_lapack" not in sys.modules:
         threading.Thread(target=_preload_lapack, daemon=True).start()
+    # So is the key of the compiled chunk program (mostly reading files: 0.2 s).
+    prefetch_keys()
     try:
         members = load_members(spec.base, spec.columns(), name="sweep")
     except MemberError as e:
@@ -398,6 +401,14 @@ def _preload_lapack() -> None:
     importlib.import_module("scipy.linalg.cython_lapack")
 
 
+def preload_zarr() -> None:
+    """Import zarr in a daemon thread, for a store about to be written: the import is
+    0.5 s, which the store's template would otherwise wait for (the command line starts
+    this before it reads the sweep file)."""
+    if "zarr" not in sys.modules:
+        threading.Thread(target=importlib.import_module, args=("zarr",), daemon=True).start()
+
+
 def _preload_xarray() -> None:
     """Import xarray, and let it look up the array libraries its first `xarray.Variable`
     checks for: where dask is installed, that imports ``dask.array`` (0.4 s)."""
@@ -472,6 +483,9 @@ def _run(sw: Sweep, progress, sink, runner=None, t_compile=None, start=None):
     }
     timing = {
         "compile_s": t_compile,
+        # how the chunk program was obtained (`mole_jax._program.compile_cached`):
+        # "executable", "exported" or "traced"; None if this run compiled nothing
+        "program": runner.source,
         "run_s": t_run,
         "write_s": t_write,
         "resumed_chunks": len(done),

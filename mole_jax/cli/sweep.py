@@ -120,6 +120,9 @@ def run(args) -> int:
         prepare,
         write_netcdf,
     )
+    from .._sweep._sweep import preload_zarr
+
+    preload_zarr()  # the store's library, while the sweep file is read and validated
 
     if args.resume:
         # The folder holds the store of the run being resumed: not empty, by design.
