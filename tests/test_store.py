@@ -96,18 +96,33 @@ def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
     for name in ("x", "num_steps", "final_x", "e_axial"):
         a = g[name]
         assert _RawArray.of(path / name, a) is not None, name
+        sep = a.metadata.chunk_key_encoding.separator
+        assert sep == "."  # flat keys: no folder per chunk
         b = twin.create_array(name, shape=a.shape, chunks=a.chunks, dtype=a.dtype,
-                              fill_value=a.metadata.fill_value, compressors=None)  # fmt: skip
+                              fill_value=a.metadata.fill_value, compressors=None,
+                              chunk_key_encoding={"name": "default", "separator": sep})  # fmt: skip
         b[:] = a[:]
         for chunk in range(-(-a.shape[0] // a.chunks[0])):  # the last one is an edge chunk
-            key = "/".join(["c", str(chunk), *["0"] * (a.ndim - 1)])
+            key = sep.join(["c", str(chunk), *["0"] * (a.ndim - 1)])
             ours, theirs = path / name / key, tmp_path / "twin.zarr" / name / key
             assert ours.exists() == theirs.exists(), (name, key)
             if ours.exists():
                 assert ours.read_bytes() == theirs.read_bytes(), (name, key)
                 compared += 1
-    assert not (path / "e_axial" / "c").exists()  # open loop: no tracking error, no file
+    assert not list((path / "e_axial").glob("c*"))  # open loop: no tracking error, no file
     assert compared == 3 * 5  # x, num_steps, final_x: 5 chunks each
+    # A store made with zarr's ``c/i/j`` keys (an older template) is written as zarr
+    # would, in row blocks (as the devices hold them) or whole.
+    x = np.asarray(g["x"][: g["x"].chunks[0]])
+    for blocks in ([x], [x[:1], x[1:]]):
+        nested = zarr.open_group(tmp_path / "nested.zarr", mode="w", zarr_format=3)
+        c = nested.create_array("x", shape=g["x"].shape, chunks=g["x"].chunks, dtype="float64",
+                                fill_value=np.nan, compressors=None)  # fmt: skip
+        raw = _RawArray.of(tmp_path / "nested.zarr" / "x", c)
+        assert raw is not None and raw.write(0, 0, blocks)
+        written = (tmp_path / "nested.zarr" / "x" / "c" / "0" / "0").read_bytes()
+        assert written == (tmp_path / "twin.zarr" / "x" / "c.0.0").read_bytes()
+        np.testing.assert_array_equal(c[: len(x)], x)
     packed = twin.create_array("packed", shape=(4,), chunks=(2,), dtype="float64")
     assert _RawArray.of(tmp_path / "twin.zarr" / "packed", packed) is None  # zstd: zarr's
 

@@ -25,6 +25,7 @@ store that keeps ``num_steps`` rather than the `ChunkResult`s).
 """
 
 import time
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -40,10 +41,69 @@ from .._simulate import SolverConfig, solve
 LOOPS = ("per_device", "lockstep")
 
 
+class Columns(Mapping):
+    """A chunk's trajectory columns, name -> ``(members, num_save)``, held as the devices'
+    own buffers: each column is a list of row blocks, one per device's shard (views of
+    the device memory on CPU, no copy), cut to the chunk's members. ``columns[name]``
+    joins a column's blocks (a copy, made once); `blocks` gives them as they are, which
+    is what the store writes and the per-member metrics read. Fetching 10,000 members'
+    31 columns of 201 states into joined arrays cost 0.4-0.8 s of a sweep's host time on
+    the 2-core machine, all of it competing with the solve for the cores."""
+
+    def __init__(self, blocks: dict[str, list[np.ndarray]]):
+        self._blocks = blocks
+        self._joined: dict[str, np.ndarray] = {}
+
+    @classmethod
+    def of(cls, columns: dict[str, np.ndarray]) -> "Columns":
+        """Columns held as one block each."""
+        return cls({c: [np.asarray(v)] for c, v in columns.items()})
+
+    def blocks(self, name: str) -> list[np.ndarray]:
+        """Column ``name`` as its row blocks (in row order)."""
+        return self._blocks[name]
+
+    def num_blocks(self) -> int:
+        return len(next(iter(self._blocks.values()), []))
+
+    def block(self, b: int) -> dict[str, np.ndarray]:
+        """Row block ``b`` of every column."""
+        return {c: v[b] for c, v in self._blocks.items()}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self._joined:
+            parts = self._blocks[name]
+            self._joined[name] = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        return self._joined[name]
+
+    def __iter__(self):
+        return iter(self._blocks)
+
+    def __len__(self) -> int:
+        return len(self._blocks)
+
+
+def _shard_blocks(x, k: int) -> list[np.ndarray]:
+    """The first ``k`` rows of the batch-sharded array ``x`` as its shards' host views, in
+    row order (one device's shard is a view of its buffer where the backend allows)."""
+    shards = sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)
+    blocks, rows = [], 0
+    for s in shards:
+        start = s.index[0].start or 0
+        if start >= k:
+            break
+        if start != rows:  # replicated or uneven shards: fall back to one joined copy
+            return [np.asarray(x)[:k]]
+        block = np.asarray(s.data)[: k - start]
+        blocks.append(block)
+        rows = start + block.shape[0]
+    return blocks if rows == k else [np.asarray(x)[:k]]
+
+
 class ChunkResult(NamedTuple):
     """What a chunk gives for exactly its members (padding dropped), plus its loops' cost."""
 
-    columns: dict[str, np.ndarray]  # name -> (members, num_save)
+    columns: Columns  # name -> (members, num_save)
     result: np.ndarray  # int (members,): `Solution.result` codes, 0 = success
     finite: np.ndarray  # bool (members,)
     num_steps: np.ndarray  # int (members,)
@@ -274,11 +334,11 @@ class ChunkRunner:
         """The results of a `submit`ted chunk, on the host."""
         index, (out, stats) = submitted
         k = len(index)
-        out, stats = jax.device_get((out, stats))
+        stats = jax.device_get(stats)
         steps = np.asarray(stats["num_steps"])[:k]
         ndev = len(self.sweep.devices)
         return ChunkResult(
-            columns={c: np.asarray(v)[:k] for c, v in out.items()},
+            columns=Columns({c: _shard_blocks(v, k) for c, v in out.items()}),
             result=np.asarray(stats["result"])[:k],
             finite=np.asarray(stats["finite"])[:k],
             num_steps=steps,

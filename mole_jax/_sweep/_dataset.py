@@ -127,7 +127,13 @@ def status_messages(result: np.ndarray, finite: np.ndarray) -> np.ndarray:
 def chunk_summaries(sw, index: np.ndarray, r) -> dict[str, np.ndarray]:
     """The per-member variables (`SUMMARY_UNITS`, ``status``, ``warnings``) of members
     ``index`` from their `ChunkResult` ``r``: each ``(len(index),)``."""
-    m = chunk_metrics(r.columns)
+    cols = r.columns
+    blocks = cols.num_blocks() if hasattr(cols, "num_blocks") else 1
+    if blocks > 1:  # row by row reductions: block by block, without joining the columns
+        parts = [chunk_metrics(cols.block(b)) for b in range(blocks)]
+        m = {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
+    else:
+        m = chunk_metrics(cols)
     out = {}
     for name in SUMMARY_UNITS:
         if name == "duration":

@@ -199,13 +199,16 @@ class SweepStore:
                 f"chunk {chunk_index} (members {index[:3].tolist()}...)"
             )
         summaries = chunk_summaries(self.sweep, index, result)
-        values = {} if self.summaries_only else dict(result.columns)
-        values.update(summaries)
+        cols = result.columns
+        # Trajectories as the devices' row blocks (`Columns`): written without joining.
+        parts = {} if self.summaries_only else {k: cols.blocks(k) for k in cols}
+        parts.update({k: [v] for k, v in summaries.items()})
+        values = {}
         rows = slice(a, b)
-        for k in list(values):
+        for k, blocks in parts.items():
             raw = self._raw(k)
-            if raw is not None and raw.write(chunk_index, a, values[k]):
-                del values[k]
+            if raw is None or not raw.write(chunk_index, a, blocks):
+                values[k] = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
 
         async def put():
             writes = (self._array(k).async_array.setitem(rows, v) for k, v in values.items())
@@ -312,15 +315,18 @@ class SweepStore:
 
 class _RawArray:
     """Writes whole chunks of a zarr v3 array stored as raw little-endian bytes (the
-    ``bytes`` codec alone, default ``c/i/j`` keys) without zarr: see the module
-    docstring. Reading stays zarr's."""
+    ``bytes`` codec alone, zarr's default chunk keys: ``c.i.j`` as the store's template
+    makes them, or ``c/i/j``) without zarr: see the module docstring. Reading stays
+    zarr's."""
 
-    def __init__(self, folder: pathlib.Path, shape, chunks, dtype: np.dtype, fill):
+    def __init__(self, folder: pathlib.Path, shape, chunks, dtype: np.dtype, fill,
+                 separator: str = "/"):  # fmt: skip
         self.folder = folder
         self.shape = tuple(shape)
         self.chunks = tuple(chunks)
         self.dtype = dtype
         self.fill = fill
+        self.separator = separator
         self._folders: set[pathlib.Path] = set()  # made already
 
     @classmethod
@@ -336,7 +342,7 @@ class _RawArray:
                 and len(codecs) == 1
                 and isinstance(codecs[0], BytesCodec)
                 and isinstance(meta.chunk_key_encoding, DefaultChunkKeyEncoding)
-                and meta.chunk_key_encoding.separator == "/"
+                and meta.chunk_key_encoding.separator in ("/", ".")
                 and not meta.storage_transformers
             )
             dtype = np.dtype(arr.dtype)
@@ -348,31 +354,28 @@ class _RawArray:
         if dtype.itemsize > 1 and endian != "little":
             return None
         fill = np.asarray(meta.fill_value, dtype=dtype)
-        return cls(folder, arr.shape, arr.chunks, dtype.newbyteorder("<"), fill)
+        separator = meta.chunk_key_encoding.separator
+        return cls(folder, arr.shape, arr.chunks, dtype.newbyteorder("<"), fill, separator)
 
-    def write(self, chunk: int, start: int, values: np.ndarray) -> bool:
-        """Store ``values`` as rows ``start, start + len(values)`` filling zarr chunk
-        ``chunk`` along the first axis (the rest of the chunk: fill). False (nothing
-        written) where those rows are not that whole chunk."""
+    def write(self, chunk: int, start: int, values) -> bool:
+        """Store ``values`` (an array, or a list of row blocks written one after the
+        other) as rows ``start, start + len(values)`` filling zarr chunk ``chunk`` along
+        the first axis (the rest of the chunk: fill). False (nothing written) where those
+        rows are not that whole chunk."""
         rows = self.chunks[0]
-        values = np.asarray(values, dtype=self.dtype)
-        n = values.shape[0]
-        whole = self.chunks[1:] == self.shape[1:] and values.shape[1:] == self.shape[1:]
+        blocks = values if isinstance(values, list) else [values]
+        blocks = [np.ascontiguousarray(np.asarray(v, dtype=self.dtype)) for v in blocks]
+        n = sum(v.shape[0] for v in blocks)
+        whole = self.chunks[1:] == self.shape[1:] and all(
+            v.shape[1:] == self.shape[1:] for v in blocks
+        )
         last = min(start + rows, self.shape[0]) - start  # rows of this chunk in the array
         if not whole or start != chunk * rows or n != last:
             return False
-        block = values
         if n < rows:  # an edge chunk: stored at the full chunk shape
-            block = np.full(self.chunks, self.fill, dtype=self.dtype)
-            block[:n] = values
-        key = self.folder / "c" / str(chunk)
-        if len(self.shape) > 1:
-            key = key.joinpath(*["0"] * (len(self.shape) - 1))
-        if self.dtype.kind == "f" and np.isnan(self.fill):
-            empty = bool(np.isnan(block).all())
-        else:
-            empty = bool((block == self.fill).all())
-        if empty:  # as zarr: a chunk equal to the fill value is not stored
+            blocks.append(np.full((rows - n, *self.chunks[1:]), self.fill, dtype=self.dtype))
+        key = self.folder / self.separator.join(["c", str(chunk), *["0"] * (len(self.shape) - 1)])
+        if all(self._all_fill(v) for v in blocks):  # as zarr: not stored
             key.unlink(missing_ok=True)
             return True
         if key.parent not in self._folders:
@@ -381,11 +384,24 @@ class _RawArray:
         tmp = key.with_name(f"{key.name}.{uuid.uuid4().hex}.partial")
         try:
             with open(tmp, "wb") as f:
-                f.write(np.ascontiguousarray(block).data)
+                for v in blocks:
+                    f.write(v.data)
             os.replace(tmp, key)
         finally:
             tmp.unlink(missing_ok=True)
         return True
+
+    def _all_fill(self, v: np.ndarray) -> bool:
+        """Whether every value of ``v`` is the fill value (decided by the first value for
+        nearly every block of a trajectory: a full pass over 500 MB of a 10,000-member
+        sweep cost 0.1-0.2 s of the cores the solve runs on)."""
+        if v.size == 0:
+            return True
+        nan_fill = self.dtype.kind == "f" and bool(np.isnan(self.fill))
+        first = v.flat[0]
+        if not (np.isnan(first) if nan_fill else first == self.fill):
+            return False
+        return bool(np.isnan(v).all() if nan_fill else (v == self.fill).all())
 
 
 def _read_rows(arr, rows: np.ndarray, rest: tuple = ()) -> np.ndarray:
@@ -513,10 +529,14 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
 
     def later(name, shape, dtype, fill, dims, attrs, compressors="auto", chunks=None):
         chunks = chunks or ((min(c, shape[0]), *shape[1:]) if shape else ())
-        empty.append(
-            dict(name=name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill,
-                 dimension_names=dims, attributes=attrs, compressors=compressors)
-        )  # fmt: skip
+        kw = dict(name=name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill,
+                  dimension_names=dims, attributes=attrs, compressors=compressors)  # fmt: skip
+        if compressors is None:
+            # Written by `_RawArray`: keys ``c.i.0`` in the array's own folder, where
+            # ``c/i/0`` made a folder per chunk and array (1,240 of them, 0.14 s of the
+            # writer's time for the 10,000-member benchmark).
+            kw["chunk_key_encoding"] = {"name": "default", "separator": "."}
+        empty.append(kw)
 
     for name in () if summaries_only else COLUMNS:
         attrs = {**variable_attrs(name), "coordinates": coordinates}

@@ -379,7 +379,10 @@ class _InMemory:
 
     def write_chunk(self, chunk_index: int, index: np.ndarray, result) -> None:
         for c, a in self._cols.items():
-            a[index] = result.columns[c]
+            row = 0
+            for block in result.columns.blocks(c):  # as the devices hold them: no join
+                a[index[row : row + len(block)]] = block
+                row += len(block)
         for name, v in chunk_summaries(self.sweep, index, result).items():
             if name not in self._summaries:
                 self._summaries[name] = np.empty(self.sweep.size, dtype=v.dtype)
