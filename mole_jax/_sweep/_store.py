@@ -19,7 +19,10 @@ is written after the data, so a process killed mid-chunk leaves that chunk unfla
 little-endian), so a chunk file is the chunk's array bytes and nothing else, and
 `write_chunk` writes those files itself (`_RawArray`: the same key, the same temporary
 file renamed over it, an all-fill chunk not stored), leaving zarr only the two text
-variables. Through zarr's asynchronous pipeline the ~50 variables of a 256-member chunk
+variables. The template gives these arrays zarr's flat chunk keys (``c.i.0``, one folder
+per array) rather than nested ones (a folder per chunk and array), and a chunk's
+trajectories are written from the devices' own row blocks (`_batch.Columns`), so the
+writer copies each byte once, into the file. Through zarr's asynchronous pipeline the ~50 variables of a 256-member chunk
 cost about 75 ms of Python each (3 s for 10,000 members, in a thread that competes with
 the solve for the cores); written directly, a few ms. A store whose arrays are encoded
 otherwise (an older template, compressed summaries) is written through zarr as before.
