@@ -22,9 +22,10 @@ file renamed over it, an all-fill chunk not stored), leaving zarr only the two t
 variables. The template gives these arrays zarr's flat chunk keys (``c.i.0``, one folder
 per array) rather than nested ones (a folder per chunk and array), and a chunk's
 trajectories are written from the devices' own row blocks (`_batch.Columns`), so the
-writer copies each byte once, into the file. Through zarr's asynchronous pipeline the ~50 variables of a 256-member chunk
-cost about 75 ms of Python each (3 s for 10,000 members, in a thread that competes with
-the solve for the cores); written directly, a few ms. A store whose arrays are encoded
+writer copies each byte once, into the file. Through zarr's asynchronous pipeline the
+~50 variables of a 256-member chunk cost about 75 ms of Python each (3 s for 10,000
+members, in a thread that competes with the solve for the cores); written directly, a
+few ms. A store whose arrays are encoded
 otherwise (an older template, compressed summaries) is written through zarr as before.
 
 **Closing.** `SweepStore.close` records the run's timing and memory once every chunk is
