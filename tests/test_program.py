@@ -204,3 +204,36 @@ def test_a_sweeps_chunk_program_is_kept_once_and_reused(tmp_path):
         attrs = json.loads((tmp_path / out / "sweep.zarr" / "zarr.json").read_text())
         programs.append(json.loads(attrs["attributes"]["timing"])["program"])
     assert programs == ["traced", "executable"]
+
+
+def test_an_executable_is_kept_per_cpu_and_devices(tmp_path, monkeypatch):
+    """An executable is compiled for one CPU and set of devices: a cache shared by
+    machines (a cluster's file system) must not hand one machine another's. Here the CPU
+    is told apart by `_program._cpu_key`: another CPU finds the export, but not the
+    executable, and keeps its own."""
+    import uuid
+
+    import jax
+
+    monkeypatch.setattr(_program, "_export_dir", lambda: tmp_path / "exported")
+    # A constant of its own: a program no earlier run put in JAX's cache, so that every
+    # compile here is fresh (an executable served by that cache would not be kept).
+    c = 1.0 + uuid.uuid4().int % 1000 / 1e4
+    f = jax.jit(lambda x: jnp.cos(x) * c - x)
+    specs = [jax.ShapeDtypeStruct((5,), jnp.float64)]
+    x = jnp.linspace(0.0, 1.0, 5)
+
+    def compiled():
+        out, source = _program.compile_cached(f, specs, "test-cpu", ["cos"], jax.devices()[:1])
+        np.testing.assert_allclose(out(x), np.cos(x) * c - x, rtol=1e-12)
+        return source
+
+    assert compiled() == "traced"
+    assert compiled() == "executable"
+    monkeypatch.setattr(_program, "_cpu_key", lambda: "another CPU")
+    assert compiled() == "exported"
+    assert compiled() == "executable"
+    assert len(list((tmp_path / "executables").glob("test-cpu-*.xlaexec"))) == 2
+    devices = jax.devices()
+    if len(devices) > 1:  # another device is another executable too
+        assert _program._machine_key(devices[:1]) != _program._machine_key(devices[1:2])
