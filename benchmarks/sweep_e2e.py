@@ -82,13 +82,15 @@ def _timing(out: pathlib.Path) -> dict:
 
 
 def import_time(runs: int = 5) -> float:
-    """Wall time of a process that only imports mole_jax (start, import, exit): the
+    """Wall time of a process that only imports mole_jax (start, import, and the exit the
+    command line makes: `mole_jax.cli.entry`'s, without the interpreter's teardown): the
     median of ``runs`` (one varies by +-0.2 s on the shared machine, which alone moves
     the 10,000-member ratio by 3 %)."""
+    code = "import os, mole_jax; os._exit(0)"
     walls = []
     for _ in range(runs):
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import mole_jax"], check=True)
+        subprocess.run([sys.executable, "-c", code], check=True)
         walls.append(time.perf_counter() - start)
     return statistics.median(walls)
 

@@ -232,7 +232,7 @@ def test_config_prints_toml(capsys):
 
     if not hasattr(mole_jax._config, "default_config_toml"):
         pytest.skip("default_config_toml is not there yet")
-    assert main(["config"]) == 0
+    assert main(["config", "--markdown"]) == 0
     raw = tomllib.loads(capsys.readouterr().out)
     assert "plan" in raw and "solver" in raw
 
@@ -294,3 +294,47 @@ def test_plot_sweep_cli_example(tmp_path, capsys):
         "sweep.zarr", "sweep.nc", "summary.csv", "sweep_depth.png", "sweep_metrics.png",
     }  # fmt: skip
     assert "wrote" in capsys.readouterr().out
+
+
+def test_console_entry_exits_at_once_with_its_output_and_status(tmp_path, capsys):
+    """`mole_jax.cli.entry` (the console script, ``python -m mole_jax``) skips the
+    interpreter's teardown: its piped output must still arrive whole (flushed first), its
+    exit status be `main`'s, and a running non-daemon thread be waited for."""
+    import os
+    import subprocess
+    import sys
+
+    assert main(["config"]) == 0
+    expected = capsys.readouterr().out
+    # One write smaller than the output buffer: it stays there until flushed (where
+    # output is buffered, as it is unless PYTHONUNBUFFERED is set).
+    assert 0 < len(expected.encode()) < 8192
+    buffered = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    ok = subprocess.run([sys.executable, "-m", "mole_jax", "config"], capture_output=True,
+                        text=True, env=buffered)  # fmt: skip
+    assert ok.returncode == 0 and ok.stdout == expected
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plan]\nradius = -1.0\n")
+    cmd = [sys.executable, "-m", "mole_jax", "simulate", str(bad), "--out", str(tmp_path / "o")]
+    failed = subprocess.run(cmd, capture_output=True, text=True)
+    assert failed.returncode == 2 and "plan.radius" in failed.stderr
+    # A thread still writing when `main` returns: the exit waits for it.
+    marker = tmp_path / "written"
+    script = textwrap.dedent(f"""
+        import threading, time
+        import mole_jax.cli as cli
+
+        def late():
+            time.sleep(0.5)
+            open({str(marker)!r}, "w").write("done")
+
+        def main():
+            threading.Thread(target=late).start()
+            return 4
+
+        cli.main = main
+        cli.entry()
+    """)
+    waited = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert waited.returncode == 4, waited.stderr
+    assert marker.read_text() == "done"

@@ -180,16 +180,34 @@ class Sweep:
             else:
                 sink.close(*_run(self, progress, sink))
             return sink
-        # A new store's template is written while the chunk program loads (or compiles):
-        # 0.5 s each for the 10,000-member benchmark, mostly waiting on files and XLA.
+        # A new store's template is written in a thread while the chunk program loads (or
+        # compiles) and the first chunk runs: 0.5 s and more for the 10,000-member
+        # benchmark, mostly waiting on files; only the first chunk's write waits for it.
         start = time.perf_counter()
         runner = ChunkRunner(self)
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
-            compiling = pool.submit(runner.compile, progress)
-            sink = open_store(store, self, resume=False, summaries_only=summaries_only)
-            t_compile = compiling.result()
-        sink.close(*_run(self, progress, sink, runner, t_compile, start))
+            making = pool.submit(
+                open_store, store, self, resume=False, summaries_only=summaries_only
+            )
+            t_compile = runner.compile(progress)
+            timing, memory = _run(self, progress, _Pending(making), runner, t_compile, start)
+            sink = making.result()
+        sink.close(timing, memory)
         return sink
+
+
+class _Pending:
+    """A new `SweepStore` whose template is still being written (``making``, a future of
+    `open_store`): no chunk is done yet, and a chunk's write waits for the template."""
+
+    def __init__(self, making: concurrent.futures.Future):
+        self._making = making
+
+    def done_chunks(self) -> set[int]:
+        return set()
+
+    def write_chunk(self, chunk_index: int, index: np.ndarray, result) -> None:
+        self._making.result().write_chunk(chunk_index, index, result)
 
 
 def _spec_of(base, axes, mode, num_save, chunk_size) -> SweepSpec:

@@ -8,7 +8,9 @@ exits 3; Ctrl-C exits 130 having written nothing.
 
 import argparse
 import importlib
+import os
 import sys
+import threading
 
 #: Subcommands and the modules implementing them; each module has ``add_parser(sub)`` and
 #: ``run(args) -> int``. The modules import the numerical code only inside ``run``, so
@@ -86,4 +88,23 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-__all__ = ["COMMANDS", "build_parser", "main"]
+def entry() -> None:
+    """The ``mole-jax`` console script (and ``python -m mole_jax``): `main`, then exit.
+
+    Once `main` has returned, its files are written and closed and its threads joined; the
+    interpreter's teardown after JAX, XLA, xarray and matplotlib have loaded would still
+    take 0.4-0.9 s (destroying modules and objects), which a user waits for at every
+    command. So the process exits at once, after flushing its output, unless a thread
+    that was not marked disposable (a daemon) is still running: then it exits normally,
+    waiting for that thread. `main` itself returns, for callers in Python.
+    """
+    status = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate()
+           if t is not threading.main_thread()):  # fmt: skip
+        sys.exit(status)
+    os._exit(status)
+
+
+__all__ = ["COMMANDS", "build_parser", "entry", "main"]
