@@ -262,7 +262,10 @@ def test_local_cluster(tmp_path, reference):
     sweep."""
     sw = mole_jax._sweep.prepare(BASE, AXES, **OPTIONS)
     run = _bounded(lambda: sw.run(store=tmp_path / "c.zarr", workers=2))
-    _assert_same(_join(*run, SWEEP_S, "the sweep on a local cluster"), reference)
+    ds = _join(*run, SWEEP_S, "the sweep on a local cluster")
+    _assert_same(ds, reference)
+    timing = json.loads(ds.attrs["timing"])
+    assert timing["prepare_s"] == sw.prepare_s > 0 and timing["chunks"] == sw.num_chunks
 
 
 @pytest.mark.parametrize(

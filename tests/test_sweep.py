@@ -435,6 +435,11 @@ def test_cli_sweep_writes_dataset_csv_and_plots(tmp_path, capsys):
     assert float(row[header.index("final_theta")]) == pytest.approx(
         float(ds["final_theta"].values[1]), rel=1e-9
     )
+    # The wall time's parts, in the dataset and on the console: prepare, compile, run.
+    timing = json.loads(ds.attrs["timing"])
+    assert {"prepare_s", "compile_s", "run_s", "write_s", "total_s", "program"} <= set(timing)
+    assert 0 < timing["prepare_s"] and 0 < timing["write_s"] < timing["run_s"] < timing["total_s"]
+    assert f"{timing['prepare_s']:.2f} s prepare + {timing['compile_s']:.2f} s compile" in cap.out
     ds.close()
 
 

@@ -81,6 +81,8 @@ class Sweep:
     resolved_base: dict
     #: Member indices in the order they run (`run_order`: by expected cost); None: as given.
     order: np.ndarray | None = None
+    #: Seconds `prepare` took (validating the members and building their batched model).
+    prepare_s: float | None = None
 
     @property
     def size(self) -> int:
@@ -254,6 +256,7 @@ def prepare(
     ``"cost"`` (members sorted into chunks by `expected_cost`; see `mole_jax._sweep._order`
     for why it is not the default).
     """
+    start = time.perf_counter()
     if order not in ORDERS:
         raise SweepError(f"sweep: order must be one of {ORDERS}, got {order!r}")
     spec = _spec_of(base, axes, mode, num_save, chunk_size)
@@ -303,6 +306,7 @@ def prepare(
         devices=devices,
         resolved_base=resolved_base,
         order=run_order(members, order),
+        prepare_s=time.perf_counter() - start,
     )
 
 
@@ -503,6 +507,7 @@ def _run(sw: Sweep, progress, sink, runner=None, t_compile=None, start=None):
         "max_rss_bytes": rss1 * 1024,
     }
     timing = {
+        "prepare_s": sw.prepare_s,
         "compile_s": t_compile,
         # how the chunk program was obtained (`mole_jax._program.compile_cached`):
         # "executable", "exported" or "traced"; None if this run compiled nothing
@@ -529,5 +534,6 @@ def _run_on_dask(sw: Sweep, progress, store, workers, scheduler):
         "num_chunks": sw.num_chunks,
         "chunk_saved_bytes": sw.bytes_per_member * sw.chunk_size,
     }
-    timing = {**stats, "resumed_chunks": resumed, "total_s": time.perf_counter() - start}
+    timing = {"prepare_s": sw.prepare_s, **stats, "resumed_chunks": resumed,
+              "total_s": time.perf_counter() - start}  # fmt: skip
     return timing, memory
