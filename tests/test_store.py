@@ -111,6 +111,44 @@ def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
                 compared += 1
     assert not list((path / "e_axial").glob("c*"))  # open loop: no tracking error, no file
     assert compared == 3 * 5  # x, num_steps, final_x: 5 chunks each
+    # The text variables (``vlen-utf8``) and the chunk flags are written raw too.
+    for name in ("status", "warnings", "chunk_done"):
+        a = g[name]
+        assert _RawArray.of(path / name, a) is not None, name
+        b = twin.create_array(name, shape=a.shape, chunks=a.chunks, dtype=a.dtype,
+                              fill_value=a.metadata.fill_value, compressors=None,
+                              chunk_key_encoding={"name": "default", "separator": "."})  # fmt: skip
+        b[:] = a[:]
+        mine = sorted(f.name for f in (path / name).glob("c*"))
+        assert mine == sorted(f.name for f in (tmp_path / "twin.zarr" / name).glob("c*"))
+        for key in mine:
+            assert (path / name / key).read_bytes() == (
+                tmp_path / "twin.zarr" / name / key
+            ).read_bytes()
+    assert len(list((path / "status").glob("c*"))) == 5  # "ok": every chunk stored
+    assert not list((path / "warnings").glob("c*"))  # no warnings: all fill, none stored
+    assert set(g["status"][:]) == {"ok"} and g["chunk_done"][:].all()
+    # Text of every kind, an edge chunk and an all-fill one, against zarr's own files.
+    texts = np.array(["ok", "héllo, ünïcode ✓", "x" * 300, "", "", "", "last"], dtype=object)
+    for store in ("ours.zarr", "zarrs.zarr"):
+        t = zarr.open_group(tmp_path / store, mode="w", zarr_format=3).create_array(
+            "t", shape=(7,), chunks=(3,), dtype=str, fill_value="", compressors=None,
+            chunk_key_encoding={"name": "default", "separator": "."})  # fmt: skip
+        if store == "zarrs.zarr":
+            t[:] = texts
+            continue
+        raw = _RawArray.of(tmp_path / store / "t", t)
+        assert raw is not None
+        for chunk in range(3):
+            assert raw.write(chunk, 3 * chunk, texts[3 * chunk : 3 * chunk + 3])
+        assert not raw.write(0, 1, texts[1:4])  # not a whole chunk: left to zarr
+        np.testing.assert_array_equal(np.asarray(t[:], dtype=object), texts)
+    assert not (tmp_path / "zarrs.zarr" / "t" / "c.1").exists()  # all fill: not stored
+    assert not (tmp_path / "ours.zarr" / "t" / "c.1").exists()
+    for key in ("c.0", "c.2"):  # c.2: the edge chunk, padded with fill
+        assert (tmp_path / "ours.zarr" / "t" / key).read_bytes() == (
+            tmp_path / "zarrs.zarr" / "t" / key
+        ).read_bytes(), key
     # A store made with zarr's ``c/i/j`` keys (an older template) is written as zarr
     # would, in row blocks (as the devices hold them) or whole.
     x = np.asarray(g["x"][: g["x"].chunks[0]])
@@ -280,9 +318,13 @@ def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     cmd = [sys.executable, "-m", "mole_jax", "sweep", f, "--out", str(out), "--quiet"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    marker = out / _sweep.STORE_NAME / "chunk_done" / "c"
+    flags = out / _sweep.STORE_NAME / "chunk_done"
+
+    def flagged() -> bool:  # a chunk's flag file, renamed into place (not a partial one)
+        return flags.is_dir() and any(not p.name.endswith(".partial") for p in flags.glob("c.*"))
+
     deadline = time.monotonic() + 120
-    while not (marker.is_dir() and any(marker.iterdir())):
+    while not flagged():
         assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
         assert time.monotonic() < deadline, "no chunk was marked done"
         time.sleep(0.002)

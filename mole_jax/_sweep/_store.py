@@ -15,18 +15,19 @@ flag). zarr writes each chunk file whole (a temporary file renamed over it), and
 is written after the data, so a process killed mid-chunk leaves that chunk unflagged and
 `done_chunks` (hence ``--resume``) runs it again: no chunk is recorded half written.
 
-**Raw chunks.** The numeric variables are stored uncompressed (zarr's ``bytes`` codec,
-little-endian), so a chunk file is the chunk's array bytes and nothing else, and
-`write_chunk` writes those files itself (`_RawArray`: the same key, the same temporary
-file renamed over it, an all-fill chunk not stored), leaving zarr only the two text
-variables. The template gives these arrays zarr's flat chunk keys (``c.i.0``, one folder
-per array) rather than nested ones (a folder per chunk and array), and a chunk's
+**Raw chunks.** Every variable is stored uncompressed: the numbers and the flags with
+zarr's ``bytes`` codec (little-endian), so a chunk file is the chunk's array bytes and
+nothing else, the two text variables with ``vlen-utf8`` alone (an item count, then each
+item's length and UTF-8 bytes). `write_chunk` writes those files itself (`_RawArray`:
+the same key, the same temporary file renamed over it, an all-fill chunk not stored).
+The template gives these arrays zarr's flat chunk keys (``c.i.0``, one folder per
+array) rather than nested ones (a folder per chunk and array), and a chunk's
 trajectories are written from the devices' own row blocks (`_batch.Columns`), so the
 writer copies each byte once, into the file. Through zarr's asynchronous pipeline the
 ~50 variables of a 256-member chunk cost about 75 ms of Python each (3 s for 10,000
 members, in a thread that competes with the solve for the cores); written directly, a
-few ms. A store whose arrays are encoded
-otherwise (an older template, compressed summaries) is written through zarr as before.
+few ms. A store whose arrays are encoded otherwise (an older template: compressed text
+and flags, compressed summaries) is written through zarr as before.
 
 **Closing.** `SweepStore.close` records the run's timing and memory once every chunk is
 flagged, and consolidates the metadata; it needs no xarray, nor does
@@ -46,6 +47,7 @@ reads no trajectory until asked. `SweepStore.finish` is `close`, then `dataset`.
 """
 
 import asyncio
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -53,6 +55,7 @@ import math
 import os
 import pathlib
 import shutil
+import struct
 import threading
 import time
 import uuid
@@ -218,12 +221,15 @@ class SweepStore:
             writes = (self._array(k).async_array.setitem(rows, v) for k, v in values.items())
             await asyncio.gather(*writes)
 
-        # All of the chunk's variables at once: about half the time of one after another
-        # (each write mostly waits on the file system).
-        if self._loop is None:
-            self._loop = asyncio.new_event_loop()
-        self._loop.run_until_complete(put())
-        self._array("chunk_done")[chunk_index] = True
+        if values:  # arrays encoded otherwise (an older template): through zarr
+            # All of them at once: about half the time of one after another (each write
+            # mostly waits on the file system).
+            if self._loop is None:
+                self._loop = asyncio.new_event_loop()
+            self._loop.run_until_complete(put())
+        flag = self._raw("chunk_done")
+        if flag is None or not flag.write(chunk_index, chunk_index, np.ones(1, dtype=bool)):
+            self._array("chunk_done")[chunk_index] = True
         for name, v in summaries.items():
             if name not in self._held:
                 dtype = object if name in TEXT_VARIABLES else v.dtype
@@ -323,42 +329,49 @@ class _RawArray:
     makes them, or ``c/i/j``) without zarr: see the module docstring. Reading stays
     zarr's."""
 
-    def __init__(self, folder: pathlib.Path, shape, chunks, dtype: np.dtype, fill,
+    def __init__(self, folder: pathlib.Path, shape, chunks, dtype: np.dtype | None, fill,
                  separator: str = "/"):  # fmt: skip
         self.folder = folder
         self.shape = tuple(shape)
         self.chunks = tuple(chunks)
-        self.dtype = dtype
+        self.dtype = dtype  # None: text (zarr's ``string``, ``vlen-utf8`` codec)
         self.fill = fill
         self.separator = separator
-        self._folders: set[pathlib.Path] = set()  # made already
+        self._folders: set[str] = set()  # made already
 
     @classmethod
     def of(cls, folder: pathlib.Path, arr) -> "_RawArray | None":
         meta = arr.metadata
         try:
-            from zarr.codecs import BytesCodec
+            from zarr.codecs import BytesCodec, VLenUTF8Codec
             from zarr.core.chunk_key_encodings import DefaultChunkKeyEncoding
 
             codecs = meta.codecs
             plain = (
                 meta.zarr_format == 3
                 and len(codecs) == 1
-                and isinstance(codecs[0], BytesCodec)
+                and isinstance(codecs[0], BytesCodec | VLenUTF8Codec)
                 and isinstance(meta.chunk_key_encoding, DefaultChunkKeyEncoding)
                 and meta.chunk_key_encoding.separator in ("/", ".")
                 and not meta.storage_transformers
             )
-            dtype = np.dtype(arr.dtype)
+            text = plain and isinstance(codecs[0], VLenUTF8Codec)
+            dtype = None if text else np.dtype(arr.dtype)
         except (AttributeError, ImportError, TypeError):
             return None
-        if not plain or dtype.kind not in "fiub" or not folder.is_dir():
+        if not plain or not folder.is_dir():
+            return None
+        separator = meta.chunk_key_encoding.separator
+        if text:
+            if len(arr.shape) != 1 or not isinstance(meta.fill_value, str):
+                return None
+            return cls(folder, arr.shape, arr.chunks, None, str(meta.fill_value), separator)
+        if dtype.kind not in "fiub":
             return None
         endian = getattr(codecs[0].endian, "value", codecs[0].endian)
         if dtype.itemsize > 1 and endian != "little":
             return None
         fill = np.asarray(meta.fill_value, dtype=dtype)
-        separator = meta.chunk_key_encoding.separator
         return cls(folder, arr.shape, arr.chunks, dtype.newbyteorder("<"), fill, separator)
 
     def write(self, chunk: int, start: int, values) -> bool:
@@ -368,7 +381,9 @@ class _RawArray:
         rows are not that whole chunk."""
         rows = self.chunks[0]
         blocks = values if isinstance(values, list) else [values]
-        blocks = [np.ascontiguousarray(np.asarray(v, dtype=self.dtype)) for v in blocks]
+        text = self.dtype is None
+        dtype = object if text else self.dtype
+        blocks = [np.ascontiguousarray(np.asarray(v, dtype=dtype)) for v in blocks]
         n = sum(v.shape[0] for v in blocks)
         whole = self.chunks[1:] == self.shape[1:] and all(
             v.shape[1:] == self.shape[1:] for v in blocks
@@ -377,22 +392,29 @@ class _RawArray:
         if not whole or start != chunk * rows or n != last:
             return False
         if n < rows:  # an edge chunk: stored at the full chunk shape
-            blocks.append(np.full((rows - n, *self.chunks[1:]), self.fill, dtype=self.dtype))
-        key = self.folder / self.separator.join(["c", str(chunk), *["0"] * (len(self.shape) - 1)])
+            blocks.append(np.full((rows - n, *self.chunks[1:]), self.fill, dtype=dtype))
+        name = self.separator.join(["c", str(chunk), *["0"] * (len(self.shape) - 1)])
+        key = os.path.join(self.folder, name)
         if all(self._all_fill(v) for v in blocks):  # as zarr: not stored
-            key.unlink(missing_ok=True)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(key)
             return True
-        if key.parent not in self._folders:
-            key.parent.mkdir(parents=True, exist_ok=True)
-            self._folders.add(key.parent)
-        tmp = key.with_name(f"{key.name}.{uuid.uuid4().hex}.partial")
+        if text:
+            blocks = [_vlen_utf8(np.concatenate(blocks))]
+        folder = os.path.dirname(key)
+        if folder not in self._folders:
+            os.makedirs(folder, exist_ok=True)
+            self._folders.add(folder)
+        tmp = f"{key}.{os.urandom(8).hex()}.partial"  # unique to this writer
         try:
             with open(tmp, "wb") as f:
                 for v in blocks:
-                    f.write(v.data)
+                    f.write(v if text else v.data)
             os.replace(tmp, key)
-        finally:
-            tmp.unlink(missing_ok=True)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
         return True
 
     def _all_fill(self, v: np.ndarray) -> bool:
@@ -401,11 +423,23 @@ class _RawArray:
         sweep cost 0.1-0.2 s of the cores the solve runs on)."""
         if v.size == 0:
             return True
+        if self.dtype is None:
+            return all(x == self.fill for x in v.flat)
         nan_fill = self.dtype.kind == "f" and bool(np.isnan(self.fill))
         first = v.flat[0]
         if not (np.isnan(first) if nan_fill else first == self.fill):
             return False
         return bool(np.isnan(v).all() if nan_fill else (v == self.fill).all())
+
+
+def _vlen_utf8(items: np.ndarray) -> bytes:
+    """A chunk of text in zarr's ``vlen-utf8`` encoding: the item count, then each item's
+    length and UTF-8 bytes (little-endian uint32s)."""
+    encoded = [str(x).encode("utf-8") for x in items]
+    parts = [struct.pack("<I", len(encoded))]
+    for b in encoded:
+        parts += [struct.pack("<I", len(b)), b]
+    return b"".join(parts)
 
 
 def _read_rows(arr, rows: np.ndarray, rest: tuple = ()) -> np.ndarray:
@@ -477,7 +511,9 @@ def _remove(paths: list[pathlib.Path]) -> None:
 
 
 def _create(path: pathlib.Path, sw, summaries_only: bool):
-    """Write the template of ``sw``'s store at ``path`` (replacing any there)."""
+    """Write the template of ``sw``'s store at ``path`` (replacing any there); returns
+    the zarr group, the thread removing the store it replaced (or None) and the empty
+    arrays it made, by name."""
     import zarr
 
     # An old store is renamed aside and its files removed in a thread (0.2-0.3 s for a
@@ -552,16 +588,21 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
         # Uncompressed too, so that `_RawArray` writes them (2 kB a chunk).
         later(name, rows.shape, dtype, fill, ["member"], {**variable_attrs(name)}, None)
     for name in TEXT_VARIABLES:
-        later(name, rows.shape, str, "", ["member"], {**variable_attrs(name)})
+        # Uncompressed (``vlen-utf8`` alone), so that `_RawArray` writes them too: through
+        # zarr's pipeline, the two text variables and the flag were a third of the
+        # writer's time.
+        later(name, rows.shape, str, "", ["member"], {**variable_attrs(name)}, None)
     done = {"long_name": "chunk i's rows are written (set after its data)"}
-    later("chunk_done", (sw.num_chunks,), "bool", False, ["chunk"], done, chunks=(1,))
+    later("chunk_done", (sw.num_chunks,), "bool", False, ["chunk"], done, None, chunks=(1,))
 
     async def make_all():
-        await asyncio.gather(*(group._async_group.create_array(**kw) for kw in empty))
+        return await asyncio.gather(*(group._async_group.create_array(**kw) for kw in empty))
 
     from zarr.core.sync import sync
 
-    sync(make_all())
+    # Kept for the writer, which would otherwise read each array's metadata back at its
+    # first write (0.15 s of the first chunk's).
+    made = {kw["name"]: zarr.Array(a) for kw, a in zip(empty, sync(make_all()), strict=True)}
     info = {
         "format": _FORMAT,
         "hash": sweep_hash(sw),
@@ -571,7 +612,7 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
         "spec": spec_to_json(sw.spec),
     }
     group.attrs.update({**sweep_attrs(sw), _INFO: json.dumps(info)})
-    return group, removing
+    return group, removing, made
 
 
 def _attach(path: pathlib.Path, sw, summaries_only: bool | None):
@@ -623,8 +664,9 @@ def open_store(
     if resume:
         return _attach(path, sweep, summaries_only)
     summaries_only = bool(summaries_only)
-    group, removing = _create(path, sweep, summaries_only)
+    group, removing, made = _create(path, sweep, summaries_only)
     store = SweepStore(path, sweep, group, summaries_only)
+    store._arrays.update(made)
     store._removing = removing
     return store
 
