@@ -281,23 +281,27 @@ def _plot_sweep_curves(plt, f, path, keys, units, values, ok, tracking, colourin
     legend = n <= LEGEND_MAX_MEMBERS
     lw, alpha = (1.6, 1.0) if legend else ((1.0, 0.8) if members.size <= 40 else (0.7, 0.5))
     fig, ax = plt.subplots(1, 3, figsize=(15, 5.2), layout="constrained")
-    for j, i in enumerate(members):
-        colour = f"C{j}" if legend else colouring.colour(i)
-        label = ", ".join(f"{k} = {_value_text(values[k][i], units[k])}" for k in keys)
-        style = dict(color=colour, lw=lw, alpha=alpha, label=label if legend else None)
-        x = f["x"].values[i]
-        if tracking:
-            ax[0].plot(f["Rc_over_R"].values[i], x, **style)
-            ax[1].plot(f["F_over_P"].values[i], x, **style)
-            ax[2].plot(f["y"].values[i], x, **style)
-            if legend:
-                ax[2].plot(f["y_ref"].values[i], f["x_ref"].values[i], color=colour, lw=1,
+    x = f["x"].values
+    if tracking:
+        panel_xy = [(f["Rc_over_R"].values, x), (f["F_over_P"].values, x), (f["y"].values, x)]
+    else:
+        t = f["t"].values
+        panel_xy = [(t, x), (t, f["y"].values), (t, np.rad2deg(f["theta"].values))]
+    if legend:
+        for j, i in enumerate(members):
+            label = ", ".join(f"{k} = {_value_text(values[k][i], units[k])}" for k in keys)
+            for a, (u, v) in zip(ax, panel_xy, strict=True):
+                a.plot(u[i], v[i], color=f"C{j}", lw=lw, alpha=alpha, label=label)
+            if tracking:
+                ax[2].plot(f["y_ref"].values[i], f["x_ref"].values[i], color=f"C{j}", lw=1,
                            ls="--", alpha=0.7)  # fmt: skip
-        else:
-            t = f["t"].values[i]
-            ax[0].plot(t, x, **style)
-            ax[1].plot(t, f["y"].values[i], **style)
-            ax[2].plot(t, np.rad2deg(f["theta"].values[i]), **style)
+    else:
+        # Many members: one collection of curves a panel (hundreds of separate lines
+        # took 1.9 s to draw for 400 members).
+        colours = [colouring.colour(i) for i in members]
+        for a, (u, v) in zip(ax, panel_xy, strict=True):
+            curves = [np.column_stack([u[i], v[i]]) for i in members]
+            _add_curves(a, curves, colours, lw, alpha)
     if tracking:
         panels = [
             ("borehole enlargement", "borehole ratio Rc/R [-]", "depth x [m]"),
@@ -335,6 +339,27 @@ def _plot_sweep_curves(plt, f, path, keys, units, values, ok, tracking, colourin
     fig.suptitle(header + drawn)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _add_curves(ax, curves: list[np.ndarray], colours: list, lw: float, alpha: float) -> None:
+    """Draw ``curves`` (each ``(n, 2)``: x, y) on ``ax`` as one `LineCollection`, broken
+    where a point is not finite, as `Axes.plot` breaks a line there."""
+    from matplotlib.collections import LineCollection
+
+    segments, seg_colours = [], []
+    for c, colour in zip(curves, colours, strict=True):
+        finite = np.isfinite(c).all(axis=1)
+        if finite.all():
+            segments.append(c)
+            seg_colours.append(colour)
+            continue
+        rows = np.flatnonzero(finite)
+        for run in np.split(rows, np.flatnonzero(np.diff(rows) > 1) + 1):
+            if run.size > 1:  # a lone point draws nothing, as in a plotted line
+                segments.append(c[run])
+                seg_colours.append(colour)
+    ax.add_collection(LineCollection(segments, colors=seg_colours, linewidths=lw, alpha=alpha))
+    ax.autoscale_view()
 
 
 def _plot_sweep_metrics(plt, f, path, keys, units, values, tracking, header):

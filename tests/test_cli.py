@@ -274,6 +274,32 @@ def test_plot_sweep_writes_both_pngs(tmp_path, sweeps, which):
         assert (tmp_path / name).stat().st_size > 20_000, name
 
 
+def test_many_curves_are_one_collection_broken_where_not_finite():
+    """`plot_sweep` draws many members' curves as one collection a panel: each curve's
+    finite runs, as a plotted line breaks at NaN (a lone finite point draws nothing)."""
+    from mole_jax._plot import _add_curves, pyplot
+
+    plt = pyplot()
+    fig, ax = plt.subplots()
+    s = np.linspace(0.0, 1.0, 6)
+    whole = np.column_stack([s, s**2])
+    broken = whole.copy()
+    broken[2, 1] = np.nan  # rows 0-1 and 3-5 remain
+    lone = np.full_like(whole, np.nan)
+    lone[4] = [0.5, 0.5]  # a single finite point: nothing drawn
+    _add_curves(ax, [whole, broken, lone], ["red", "green", "blue"], 1.0, 1.0)
+    (lc,) = ax.collections
+    segments = lc.get_segments()
+    assert [len(seg) for seg in segments] == [6, 2, 3]
+    np.testing.assert_array_equal(segments[2], whole[3:])
+    import matplotlib.colors as mcolors
+
+    expected = [mcolors.to_rgba(c) for c in ("red", "green", "green")]
+    np.testing.assert_array_equal(lc.get_colors(), expected)
+    assert ax.get_xlim()[0] < 0.0 < 1.0 < ax.get_xlim()[1]  # scaled to the curves
+    plt.close(fig)
+
+
 def test_plot_sweep_cli_example(tmp_path, capsys):
     f = tmp_path / "sweep.toml"
     f.write_text(
