@@ -232,7 +232,7 @@ def test_config_prints_toml(capsys):
 
     if not hasattr(mole_jax._config, "default_config_toml"):
         pytest.skip("default_config_toml is not there yet")
-    assert main(["config", "--markdown"]) == 0
+    assert main(["config"]) == 0
     raw = tomllib.loads(capsys.readouterr().out)
     assert "plan" in raw and "solver" in raw
 
