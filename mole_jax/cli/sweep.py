@@ -183,11 +183,14 @@ def run(args) -> int:
     timing = json.loads(attrs["timing"])
     print(f"wrote {output.path}/ ({', '.join(written)})")
     resumed = timing.get("resumed_chunks", 0)
+    parts = [f"{sw.prepare_s:.2f} s prepare"]
+    if "compile_s" in timing:  # on Dask, each worker compiles within the run
+        parts.append(f"{timing['compile_s']:.2f} s compile")
     writing = f" ({timing['write_s']:.2f} s of writing overlapped)" if "write_s" in timing else ""
+    parts.append(f"{timing.get('run_s', 0.0):.2f} s run{writing}")
     print(
-        f"  {sw.size} members, {failed} failed; {sw.prepare_s:.2f} s prepare + "
-        f"{timing.get('compile_s', 0.0):.2f} s compile + {timing.get('run_s', 0.0):.2f} s "
-        f"run{writing}; {mem['bytes_per_member'] / 1e3:.1f} kB saved per member"
+        f"  {sw.size} members, {failed} failed; {' + '.join(parts)}; "
+        f"{mem['bytes_per_member'] / 1e3:.1f} kB saved per member"
         + (
             f", XLA peak ~{mem['xla_peak_bytes_per_member'] / 1e3:.1f} kB per member"
             if mem.get("xla_peak_bytes_per_member")
