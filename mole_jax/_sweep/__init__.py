@@ -15,11 +15,13 @@ from ._dataset import (
 from ._spec import SweepError as SweepError, SweepSpec as SweepSpec, load_sweep as load_sweep
 from ._store import (
     STORE_NAME as STORE_NAME,
+    StoreCheck as StoreCheck,
     StoreError as StoreError,
     SweepStore as SweepStore,
     dataset_bytes as dataset_bytes,
     open_store as open_store,
     run_chunk_task as run_chunk_task,
+    verify_store as verify_store,
 )
 from ._sweep import (
     DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE,

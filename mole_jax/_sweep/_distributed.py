@@ -179,7 +179,8 @@ def run_on_dask(
         progress.message(f"all {len(chunks)} chunks are already in the store")
         return {"run_s": 0.0, "chunks": 0, "workers": 0, "task_s": 0.0}
     text = spec_to_json(sweep.spec)
-    options = {"num_save": sweep.num_save, "chunk_size": sweep.chunk_size}
+    options = {"num_save": sweep.num_save, "chunk_size": sweep.chunk_size,
+               "fsync": getattr(store, "fsync", True)}  # fmt: skip
     store_path = str(pathlib.Path(store.path).resolve())
     # The key names the sweep and its store, so two sweeps (or one sweep into two stores)
     # on one scheduler never share a task.

@@ -15,6 +15,20 @@ flag). zarr writes each chunk file whole (a temporary file renamed over it), and
 is written after the data, so a process killed mid-chunk leaves that chunk unflagged and
 `done_chunks` (hence ``--resume``) runs it again: no chunk is recorded half written.
 
+**Durable, verifiable.** A killed process loses no written file, but a power loss or an
+operating-system crash can lose what the kernel had not yet put on disk, in any order: a
+flag could survive its data. So before the flag, the chunk's files and their folders are
+synced (``fsync``, in threads: the file system then commits them together), and its
+checksum record is written (`CHECKSUMS`: the size and CRC-32 of each file, computed from
+the bytes as they are written, and which of its files were left unstored as all fill);
+the flag is synced after it. The first chunk also syncs the template, which the data is
+unreadable without. `verify_store` (``mole-jax sweep --verify``) checks every flagged
+chunk's files against its record: a file cut short, altered, missing, or a flag without
+its record; ``--resume`` (`SweepStore.repair`) clears the flags of those that fail, so
+they run again. ``fsync=False`` (``--no-fsync``) skips the syncing, not the records. A
+store of an older mole_jax (format 1) has no records: its chunks are only checked to be
+readable and to hold a status for each member, so a flipped byte goes unseen there.
+
 **Raw chunks.** Every variable is stored uncompressed: the numbers and the flags with
 zarr's ``bytes`` codec (little-endian), so a chunk file is the chunk's array bytes and
 nothing else, the two text variables with ``vlen-utf8`` alone (an item count, then each
@@ -47,6 +61,7 @@ reads no trajectory until asked. `SweepStore.finish` is `close`, then `dataset`.
 """
 
 import asyncio
+import concurrent.futures
 import contextlib
 import dataclasses
 import hashlib
@@ -59,6 +74,8 @@ import struct
 import threading
 import time
 import uuid
+import zlib
+from typing import NamedTuple
 
 import numpy as np
 
@@ -83,7 +100,14 @@ from ._spec import SweepError, SweepSpec
 STORE_NAME = "sweep.zarr"
 #: Attribute of the store's group holding what `open_store` checks on resume.
 _INFO = "mole_jax_store"
-_FORMAT = 1
+#: 2: each chunk's checksum record (`CHECKSUMS`) is written, and every file synced, before
+#: its flag; 1: neither (an older mole_jax), so such a store can be checked for
+#: readability only.
+_FORMAT = 2
+#: The array of per-chunk checksum records: JSON text, one zarr chunk per sweep chunk,
+#: ``{"crc32": {file: [bytes, crc] or null}}`` for every file of the chunk (null: none
+#: stored, the rows being all fill), written after the chunk's data, before its flag.
+CHECKSUMS = "chunk_checksum"
 
 
 class StoreError(SweepError):
@@ -140,10 +164,19 @@ def _rows(sw) -> np.ndarray:
 class SweepStore:
     """A sweep's zarr store, open for writing chunks; make with `open_store`."""
 
-    def __init__(self, path: pathlib.Path, sweep, group, summaries_only: bool):
+    def __init__(self, path: pathlib.Path, sweep, group, summaries_only: bool,
+                 fsync: bool = True):  # fmt: skip
         self.path = path
         self.sweep = sweep
         self.summaries_only = summaries_only
+        #: Sync each chunk's files to disk before its flag (see `write_chunk`).
+        self.fsync = fsync
+        #: Whether the store records each chunk's checksums (stores of format 2 on).
+        self.checksums = (path / CHECKSUMS / "zarr.json").is_file()
+        self._synced_template = False
+        self._syncer = None  # threads syncing a chunk's files (`_sync`)
+        self._sealer = None  # the thread sealing written chunks (`_seal`)
+        self._sealing: dict[int, concurrent.futures.Future] = {}
         self._group = group
         self._rows = np.asarray(group["member"][:], dtype=np.int64)
         self._arrays: dict = {}
@@ -181,22 +214,18 @@ class SweepStore:
 
     def done_chunks(self) -> set[int]:
         """The chunks whose results are in the store (flagged after their data)."""
-        flags = self._array("chunk_done")
-        try:
-            return {int(i) for i in np.flatnonzero(flags[:])}
-        except Exception:  # noqa: BLE001  (a flag file cut short: read them one by one)
-            done = set()
-            for i in range(flags.shape[0]):
-                try:
-                    if bool(flags[i]):
-                        done.add(i)
-                except Exception:  # noqa: BLE001  (an unreadable flag: not done)
-                    pass
-            return done
+        self.flush()
+        return _flagged(self._array("chunk_done"))
 
     def write_chunk(self, chunk_index: int, index: np.ndarray, result) -> None:
         """Write chunk ``chunk_index`` (members ``index``, its `ChunkResult` ``result``)
-        into its rows, then flag it done."""
+        into its rows, then flag it done.
+
+        The flag comes last: after the chunk's files are written (and, where `fsync`,
+        synced to disk with their folders, in a thread: see `flush`) and after its
+        checksum record, so that a flag read after a crash names a chunk whose data
+        reached the disk, and `verify` can tell whether it still holds what was
+        written."""
         c = self.sweep.chunk_size
         a = chunk_index * c
         b = a + len(index)
@@ -211,10 +240,14 @@ class SweepStore:
         parts = {} if self.summaries_only else {k: cols.blocks(k) for k in cols}
         parts.update({k: [v] for k, v in summaries.items()})
         values = {}
+        written: list[_Written] = []
         rows = slice(a, b)
         for k, blocks in parts.items():
             raw = self._raw(k)
-            if raw is None or not raw.write(chunk_index, a, blocks):
+            done = raw.write(chunk_index, a, blocks) if raw is not None else False
+            if done:
+                written.append(done)
+            else:
                 values[k] = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
 
         async def put():
@@ -227,15 +260,112 @@ class SweepStore:
             if self._loop is None:
                 self._loop = asyncio.new_event_loop()
             self._loop.run_until_complete(put())
-        flag = self._raw("chunk_done")
-        if flag is None or not flag.write(chunk_index, chunk_index, np.ones(1, dtype=bool)):
-            self._array("chunk_done")[chunk_index] = True
+            written += [_written_file(self._chunk_file(k, chunk_index)) for k in values]
         for name, v in summaries.items():
             if name not in self._held:
                 dtype = object if name in TEXT_VARIABLES else v.dtype
                 self._held[name] = np.empty(len(self._rows), dtype=dtype)
             self._held[name][a:b] = v
         self._held_rows[a:b] = True
+        if not self.fsync:
+            self._seal(chunk_index, written)
+            return
+        # Sealed (synced, recorded, flagged) in a thread of its own, so that the writer
+        # goes on to the next chunk while the disk commits this one: the flag still comes
+        # after its data, and `flush` (hence `done_chunks` and `close`) waits for it.
+        self._check_sealed()
+        for name in ("chunk_done", CHECKSUMS):  # made here: the caches are the writer's
+            if name != CHECKSUMS or self.checksums:
+                self._raw(name)
+        if self._sealer is None:
+            self._sealer = concurrent.futures.ThreadPoolExecutor(1, "store-seal")
+        self._sealing[chunk_index] = self._sealer.submit(self._seal, chunk_index, written)
+
+    def _seal(self, chunk_index: int, written: list["_Written"]) -> None:
+        """Sync chunk ``chunk_index``'s files ``written`` (where `fsync`), record their
+        checksums, then flag the chunk done."""
+        if self.fsync:
+            self._sync(written)
+        if self.checksums:
+            files = {
+                os.path.relpath(w.key, self.path).replace(os.sep, "/"): (
+                    None if w.size is None else [w.size, f"{w.crc:08x}"]
+                )
+                for w in written
+            }
+            record = np.array([json.dumps({"crc32": files}, sort_keys=True)], dtype=object)
+            self._write_one(CHECKSUMS, chunk_index, record)
+        self._write_one("chunk_done", chunk_index, np.ones(1, dtype=bool))
+
+    def _check_sealed(self, wait: bool = False) -> None:
+        """Forget the chunks sealed; raise the first error of one that failed (naming
+        it). ``wait``: wait for every chunk still being sealed first."""
+        for i, future in sorted(self._sealing.items()):
+            if not (wait or future.done()):
+                continue
+            del self._sealing[i]
+            try:
+                future.result()
+            except Exception as e:
+                raise StoreError(
+                    f"{self.path}: chunk {i} could not be flagged done ({type(e).__name__}: {e})"
+                ) from e
+
+    def flush(self) -> None:
+        """Wait until every chunk written is flagged done (synced: see `write_chunk`)."""
+        self._check_sealed(wait=True)
+
+    def _chunk_file(self, name: str, chunk: int) -> str:
+        """The file of zarr chunk ``chunk`` (along the first axis) of array ``name``."""
+        arr = self._array(name)
+        key = arr.metadata.encode_chunk_key((chunk, *[0] * (len(arr.shape) - 1)))
+        return os.path.join(self.path, name, *key.split("/"))
+
+    def _write_one(self, name: str, chunk: int, value: np.ndarray) -> None:
+        """Write the one-item chunk ``chunk`` of ``name`` (a flag, a checksum record),
+        synced to disk where `fsync`."""
+        raw = self._raw(name)
+        done = raw.write(chunk, chunk, value) if raw is not None else False
+        if not done:  # an older template's compressed flags: through zarr
+            self._array(name)[chunk] = value[0]
+            done = _written_file(self._chunk_file(name, chunk))
+        if self.fsync:
+            self._sync([done])
+
+    def _sync(self, written: list["_Written"]) -> None:
+        """Sync the files ``written`` (those stored) and their folders to disk: in
+        threads, so that the file system commits them together rather than one by one.
+        The first time, the store's template too (its metadata and coordinates), which
+        the chunks' data is useless without."""
+        if self._syncer is None:
+            self._syncer = concurrent.futures.ThreadPoolExecutor(8, "store-sync")
+        files = [w.key for w in written if w.size is not None]
+        folders = {os.path.dirname(w.key) for w in written}
+        if not self._synced_template:
+            template, template_folders = _template_files(self.path, self._skip_in_template())
+            files += template
+            folders |= template_folders
+            self._synced_template = True
+        list(self._syncer.map(_fsync, files))
+        list(self._syncer.map(_fsync, sorted(folders)))
+
+    def _skip_in_template(self) -> set[str]:
+        """The arrays written chunk by chunk (their files are synced with each chunk)."""
+        return {*self.variables, "chunk_done", CHECKSUMS}
+
+    def verify(self) -> "StoreCheck":
+        """Check every chunk flagged done against its checksum record (`verify_store`)."""
+        return _verify(self.path, self._group, self._rows, self.sweep.chunk_size,
+                       self.sweep.num_chunks, self.variables, self.checksums,
+                       self.done_chunks())  # fmt: skip
+
+    def repair(self) -> "StoreCheck":
+        """`verify`, then clear the flags of the chunks that fail it, so that a resumed
+        run redoes them; returns what `verify` found."""
+        check = self.verify()
+        for i in sorted(check.corrupt):
+            self._write_one("chunk_done", i, np.zeros(1, dtype=bool))
+        return check
 
     def _member_order(self) -> np.ndarray:
         """``order[m]``: the row member ``m`` is stored in."""
@@ -282,6 +412,13 @@ class SweepStore:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", zarr.errors.ZarrUserWarning)
             zarr.consolidate_metadata(self._group.store)
+        if self.fsync:
+            _fsync(os.path.join(self.path, "zarr.json"))
+            _fsync(str(self.path))
+        for pool in (self._sealer, self._syncer):
+            if pool is not None:
+                pool.shutdown()
+        self._sealer = self._syncer = None
         self.attrs = attrs
         return attrs
 
@@ -374,11 +511,12 @@ class _RawArray:
         fill = np.asarray(meta.fill_value, dtype=dtype)
         return cls(folder, arr.shape, arr.chunks, dtype.newbyteorder("<"), fill, separator)
 
-    def write(self, chunk: int, start: int, values) -> bool:
+    def write(self, chunk: int, start: int, values) -> "_Written | bool":
         """Store ``values`` (an array, or a list of row blocks written one after the
         other) as rows ``start, start + len(values)`` filling zarr chunk ``chunk`` along
-        the first axis (the rest of the chunk: fill). False (nothing written) where those
-        rows are not that whole chunk."""
+        the first axis (the rest of the chunk: fill). Returns the `_Written` file (its
+        size and CRC-32, for the chunk's checksum record), or False (nothing written)
+        where those rows are not that whole chunk."""
         rows = self.chunks[0]
         blocks = values if isinstance(values, list) else [values]
         text = self.dtype is None
@@ -398,7 +536,7 @@ class _RawArray:
         if all(self._all_fill(v) for v in blocks):  # as zarr: not stored
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(key)
-            return True
+            return _Written(key, None, None)
         if text:
             blocks = [_vlen_utf8(np.concatenate(blocks))]
         folder = os.path.dirname(key)
@@ -406,16 +544,20 @@ class _RawArray:
             os.makedirs(folder, exist_ok=True)
             self._folders.add(folder)
         tmp = f"{key}.{os.urandom(8).hex()}.partial"  # unique to this writer
+        size, crc = 0, 0
         try:
             with open(tmp, "wb") as f:
                 for v in blocks:
-                    f.write(v if text else v.data)
+                    data = v if text else v.data
+                    # The checksum of the bytes as they are written: no file is read back.
+                    crc = zlib.crc32(data, crc)
+                    size += f.write(data)
             os.replace(tmp, key)
         except BaseException:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
             raise
-        return True
+        return _Written(key, size, crc)
 
     def _all_fill(self, v: np.ndarray) -> bool:
         """Whether every value of ``v`` is the fill value (decided by the first value for
@@ -430,6 +572,216 @@ class _RawArray:
         if not (np.isnan(first) if nan_fill else first == self.fill):
             return False
         return bool(np.isnan(v).all() if nan_fill else (v == self.fill).all())
+
+
+class _Written(NamedTuple):
+    """A chunk file as written: its path, size and CRC-32 (size None: no file stored,
+    the chunk being all fill)."""
+
+    key: str
+    size: int | None
+    crc: int | None
+
+
+def _written_file(key: str) -> _Written:
+    """The `_Written` of a chunk file another writer (zarr) wrote, read back."""
+    try:
+        data = pathlib.Path(key).read_bytes()
+    except FileNotFoundError:
+        return _Written(key, None, None)
+    return _Written(key, len(data), zlib.crc32(data))
+
+
+def _fsync(path: str) -> None:
+    """Sync the file or folder ``path`` to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _template_files(path: pathlib.Path, skip: set[str]) -> tuple[list[str], set[str]]:
+    """The files and folders of the store at ``path`` written with its template: every
+    array's metadata, and the chunk files of the arrays not in ``skip``."""
+    files = [str(path / "zarr.json")]
+    folders = {str(path), str(path.parent)}
+    for entry in os.scandir(path):
+        if not entry.is_dir():
+            continue
+        folders.add(entry.path)
+        if entry.name in skip:
+            if os.path.isfile(meta := os.path.join(entry.path, "zarr.json")):
+                files.append(meta)
+            continue
+        for root, _dirs, names in os.walk(entry.path):
+            folders.add(root)
+            files += [os.path.join(root, n) for n in names if not n.endswith(".partial")]
+    return files, folders
+
+
+def _flagged(flags) -> set[int]:
+    """The chunks whose flag in the array ``flags`` is set (an unreadable flag: not)."""
+    try:
+        return {int(i) for i in np.flatnonzero(flags[:])}
+    except Exception:  # noqa: BLE001  (a flag file cut short: read them one by one)
+        done = set()
+        for i in range(flags.shape[0]):
+            try:
+                if bool(flags[i]):
+                    done.add(i)
+            except Exception:  # noqa: BLE001  (an unreadable flag: not done)
+                pass
+        return done
+
+
+@dataclasses.dataclass
+class StoreCheck:
+    """What `verify_store` found in a store: each chunk verified (flagged done, and its
+    files as written), missing (not flagged: not yet run, or killed) or corrupt (flagged,
+    but a file is missing, cut short or altered; or, in a store without checksums, not
+    readable); ``corrupt`` maps each such chunk to why, naming its files."""
+
+    path: pathlib.Path
+    num_chunks: int
+    chunk_size: int
+    rows: np.ndarray
+    verified: list[int]
+    missing: list[int]
+    corrupt: dict[int, str]
+    #: False: a store of an older mole_jax, without checksum records: the chunks flagged
+    #: done were only checked to be readable, and to hold each member's status.
+    checksums: bool
+
+    @property
+    def clean(self) -> bool:
+        return not self.missing and not self.corrupt
+
+    def members(self, chunks) -> np.ndarray:
+        """The members held by ``chunks``, sorted."""
+        c = self.chunk_size
+        parts = [self.rows[i * c : (i + 1) * c] for i in chunks]
+        m = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        return np.sort(m[m >= 0])
+
+
+def _verify(path, group, rows, chunk_size, num_chunks, names, checksums, done) -> StoreCheck:
+    """`StoreCheck` of the store at ``path`` (its zarr ``group``, ``rows``, layout and
+    member variables ``names``): the chunks ``done`` checked one by one."""
+    corrupt = {}
+    for i in sorted(done):
+        if checksums:
+            why = _check_record(path, i)
+        else:
+            why = _check_readable(group, names, i, chunk_size, rows)
+        if why:
+            corrupt[i] = why
+    return StoreCheck(
+        path=pathlib.Path(path),
+        num_chunks=num_chunks,
+        chunk_size=chunk_size,
+        rows=rows,
+        verified=sorted(set(done) - set(corrupt)),
+        missing=sorted(set(range(num_chunks)) - set(done)),
+        corrupt=corrupt,
+        checksums=checksums,
+    )
+
+
+def _check_record(path: pathlib.Path, chunk: int) -> str | None:
+    """Why chunk ``chunk``'s files differ from its checksum record (None: they do not)."""
+    name = f"{CHECKSUMS}/c.{chunk}"
+    try:
+        record = json.loads(_read_vlen_utf8((path / name).read_bytes())[0])
+        files = record["crc32"]
+        if not isinstance(files, dict):
+            raise TypeError(type(files))
+    except FileNotFoundError:
+        return f"{name}: no checksum record (a flag without the chunk's data)"
+    except (ValueError, KeyError, IndexError, TypeError, struct.error):
+        return f"{name}: checksum record unreadable"
+    bad = []
+    for key, entry in sorted(files.items()):
+        parts = pathlib.PurePosixPath(key).parts
+        if not parts or key.startswith("/") or ".." in parts:  # not a file of this store
+            return f"{name}: checksum record unreadable (it names {key!r})"
+        file = path / key
+        if entry is None:  # all fill: none was stored
+            if file.exists():
+                bad.append(f"{key}: a file where none was written")
+            continue
+        try:
+            data = file.read_bytes()
+        except FileNotFoundError:
+            bad.append(f"{key}: missing")
+            continue
+        size, crc = entry
+        if len(data) != size:
+            bad.append(f"{key}: {len(data)} bytes, {size} written (cut short or altered)")
+        elif f"{zlib.crc32(data):08x}" != crc:
+            bad.append(f"{key}: CRC-32 {zlib.crc32(data):08x}, {crc} written (altered)")
+    return "; ".join(bad) or None
+
+
+def _check_readable(group, names, chunk: int, chunk_size: int, rows) -> str | None:
+    """Why chunk ``chunk`` of a store without checksums cannot be read back (None: it
+    can, and each of its members has a status)."""
+    a, b = chunk * chunk_size, min((chunk + 1) * chunk_size, len(rows))
+    bad = []
+    for name in names:
+        try:
+            arr = group[name]
+        except KeyError:
+            continue
+        try:
+            values = np.asarray(arr[a:b])
+        except Exception as e:  # noqa: BLE001  (any decoding error: not readable)
+            bad.append(f"{name}, chunk {chunk}: unreadable ({type(e).__name__}: {e})")
+            continue
+        # Every member has a status ("ok" or why it failed): an empty one is a missing file.
+        if name == "status" and any(not str(v) for v in values[rows[a:b] >= 0]):
+            bad.append(f"{name}, chunk {chunk}: no status (its file is missing)")
+    return "; ".join(bad) or None
+
+
+def verify_store(path: str | pathlib.Path) -> StoreCheck:
+    """Check the sweep store at ``path`` (a ``.zarr`` folder) without its sweep file:
+    every chunk flagged done against its checksum record (or, in a store of an older
+    mole_jax, for readability); `StoreError` if ``path`` is no sweep store."""
+    import zarr
+
+    path = pathlib.Path(path)
+    if not (path / "zarr.json").is_file():
+        raise StoreError(f"{path} is no zarr store (no {path / 'zarr.json'})")
+    try:
+        group = zarr.open_group(path, mode="r")
+        info = json.loads(group.attrs[_INFO])
+        num_chunks, chunk_size = int(info["num_chunks"]), int(info["chunk_size"])
+    except Exception:  # noqa: BLE001  (any reason it cannot be read as ours)
+        raise StoreError(f"{path} is not a mole_jax sweep store") from None
+    try:
+        rows = np.asarray(group["member"][:], dtype=np.int64)
+        done = _flagged(group["chunk_done"])
+    except Exception as e:  # noqa: BLE001
+        raise StoreError(f"{path}: its template is unreadable ({type(e).__name__}: {e})") from None
+    per_member = (*SUMMARY_UNITS, *TEXT_VARIABLES)
+    names = per_member if info.get("summaries_only") else (*COLUMNS, *per_member)
+    checksums = (path / CHECKSUMS / "zarr.json").is_file()
+    return _verify(path, group, rows, chunk_size, num_chunks, names, checksums, done)
+
+
+def _read_vlen_utf8(data: bytes) -> list[str]:
+    """The items of a ``vlen-utf8`` chunk (`_vlen_utf8`); `ValueError` if cut short."""
+    (count,) = struct.unpack_from("<I", data, 0)
+    items, at = [], 4
+    for _ in range(count):
+        (n,) = struct.unpack_from("<I", data, at)
+        at += 4
+        if at + n > len(data):
+            raise ValueError("vlen-utf8 chunk cut short")
+        items.append(data[at : at + n].decode("utf-8"))
+        at += n
+    return items
 
 
 def _vlen_utf8(items: np.ndarray) -> bytes:
@@ -594,6 +946,8 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
         later(name, rows.shape, str, "", ["member"], {**variable_attrs(name)}, None)
     done = {"long_name": "chunk i's rows are written (set after its data)"}
     later("chunk_done", (sw.num_chunks,), "bool", False, ["chunk"], done, None, chunks=(1,))
+    crc = {"long_name": "chunk i's files: size and CRC-32 of each (JSON, set before its flag)"}
+    later(CHECKSUMS, (sw.num_chunks,), str, "", ["chunk"], crc, None, chunks=(1,))
 
     async def make_all():
         return await asyncio.gather(*(group._async_group.create_array(**kw) for kw in empty))
@@ -615,7 +969,7 @@ def _create(path: pathlib.Path, sw, summaries_only: bool):
     return group, removing, made
 
 
-def _attach(path: pathlib.Path, sw, summaries_only: bool | None):
+def _attach(path: pathlib.Path, sw, summaries_only: bool | None, fsync: bool = True):
     """Open the existing store at ``path`` for ``sw``; raise `StoreError` if it is not
     this sweep's. ``summaries_only`` None: as the store was made."""
     import zarr
@@ -641,7 +995,7 @@ def _attach(path: pathlib.Path, sw, summaries_only: bool | None):
         raise StoreError(
             f"--resume: {path} was made {made} --summaries-only; resume it the same way"
         )
-    store = SweepStore(path, sw, group, bool(info.get("summaries_only")))
+    store = SweepStore(path, sw, group, bool(info.get("summaries_only")), fsync)
     if not np.array_equal(store._rows, _rows(sw)):
         raise StoreError(
             f"--resume: {path} orders its members into chunks differently (made by "
@@ -651,7 +1005,12 @@ def _attach(path: pathlib.Path, sw, summaries_only: bool | None):
 
 
 def open_store(
-    path: str | pathlib.Path, sweep, *, resume: bool, summaries_only: bool | None = False
+    path: str | pathlib.Path,
+    sweep,
+    *,
+    resume: bool,
+    summaries_only: bool | None = False,
+    fsync: bool = True,
 ) -> SweepStore:
     """The zarr store of ``sweep`` at ``path`` (a ``.zarr`` folder).
 
@@ -659,13 +1018,17 @@ def open_store(
     none, or it was made by another sweep: the hash of spec and resolved base differ);
     otherwise write a new template, replacing any store at ``path``. ``summaries_only``:
     per-member variables only, no trajectories (None, resuming: as the store was made).
+    ``fsync``: sync each chunk's files to disk before its flag (default); False trades
+    that for speed: after a power loss or an operating-system crash (not a killed
+    process), ``--resume`` may then find chunks flagged whose data is lost, which its
+    verification redoes.
     """
     path = pathlib.Path(path)
     if resume:
-        return _attach(path, sweep, summaries_only)
+        return _attach(path, sweep, summaries_only, fsync)
     summaries_only = bool(summaries_only)
     group, removing, made = _create(path, sweep, summaries_only)
-    store = SweepStore(path, sweep, group, summaries_only)
+    store = SweepStore(path, sweep, group, summaries_only, fsync)
     store._arrays.update(made)
     store._removing = removing
     return store
@@ -678,14 +1041,17 @@ _RUNNERS: dict = {}
 def run_chunk_task(spec_json: str, options: dict, chunk_index: int, store_path: str) -> dict:
     """Run chunk ``chunk_index`` of the sweep ``spec_json`` (`spec_to_json`) and write it
     into the store at ``store_path``: the task a Dask worker runs. ``options`` go to
-    `prepare` (``num_save``, ``chunk_size``: the store's). Returns ``num_steps`` (the
-    chunk's member steps), ``members`` and ``seconds``."""
+    `prepare` (``num_save``, ``chunk_size``: the store's), but ``fsync``, the store's
+    (`open_store`). Returns ``num_steps`` (the chunk's member steps), ``members`` and
+    ``seconds``."""
     from .._progress import QuietProgressMeter
     from ._batch import ChunkRunner
     from ._sweep import prepare
 
     start = time.perf_counter()
     key = (spec_json, json.dumps(options, sort_keys=True), str(store_path))
+    options = dict(options)
+    fsync = bool(options.pop("fsync", True))
     if key not in _RUNNERS:
         import jax
 
@@ -700,7 +1066,7 @@ def run_chunk_task(spec_json: str, options: dict, chunk_index: int, store_path: 
         sw = dataclasses.replace(prepare(spec, devices=devices, **options), spec=spec)
         runner = ChunkRunner(sw)
         runner.compile(QuietProgressMeter())
-        store = _attach(pathlib.Path(store_path), sw, None)
+        store = _attach(pathlib.Path(store_path), sw, None, fsync)
         _RUNNERS[key] = (sw, runner, store)
     sw, runner, store = _RUNNERS[key]
     index = sw.chunks()[chunk_index]
@@ -708,6 +1074,7 @@ def run_chunk_task(spec_json: str, options: dict, chunk_index: int, store_path: 
         return {"num_steps": 0, "members": 0, "seconds": time.perf_counter() - start}
     r = runner(index)
     store.write_chunk(chunk_index, index, r)
+    store.flush()  # the client takes a finished task for a chunk flagged done
     return {
         "num_steps": int(np.sum(r.num_steps)),
         "members": len(index),

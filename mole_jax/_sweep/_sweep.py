@@ -126,6 +126,7 @@ class Sweep:
         summaries_only: bool | None = False,
         workers: int | None = None,
         scheduler: str | None = None,
+        fsync: bool = True,
     ):
         """Run the sweep; returns its `xarray.Dataset` (see `sweep`).
 
@@ -136,7 +137,8 @@ class Sweep:
         variables only, no trajectories (None, resuming: as the store was made).
         ``workers`` or ``scheduler``: run the chunks as Dask tasks (a local cluster of that
         many worker processes, or the scheduler at that address) that write into
-        ``store``.
+        ``store``. ``fsync``: sync each chunk's files to disk before flagging it done
+        (`open_store`).
         """
         # The dataset at the end needs xarray (and pandas), about 0.8 s to import: in a
         # thread while the sweep runs, which leaves Python's lock free for most of it.
@@ -154,6 +156,7 @@ class Sweep:
             summaries_only=summaries_only,
             workers=workers,
             scheduler=scheduler,
+            fsync=fsync,
         )
         return sink.dataset()
 
@@ -166,6 +169,7 @@ class Sweep:
         summaries_only: bool | None = False,
         workers: int | None = None,
         scheduler: str | None = None,
+        fsync: bool = True,
     ):
         """Run the sweep into the zarr store at ``store`` (arguments as `run`) and close
         it; returns the `SweepStore`, whose ``dataset()`` is what `run` returns. Unlike
@@ -176,11 +180,14 @@ class Sweep:
         progress = progress or QuietProgressMeter()
         distributed = workers is not None or scheduler is not None
         if distributed or resume:
-            sink = open_store(store, self, resume=resume, summaries_only=summaries_only)
+            opened = dict(resume=resume, summaries_only=summaries_only, fsync=fsync)
+            sink = open_store(store, self, **opened)
+            checked = _repair(sink, progress) if resume else {}
             if distributed:
-                sink.close(*_run_on_dask(self, progress, sink, workers, scheduler))
+                timing, memory = _run_on_dask(self, progress, sink, workers, scheduler)
             else:
-                sink.close(*_run(self, progress, sink))
+                timing, memory = _run(self, progress, sink)
+            sink.close({**timing, **checked}, memory)
             return sink
         # A new store's template is written in a thread while the chunk program loads (or
         # compiles) and the first chunk runs: 0.5 s and more for the 10,000-member
@@ -189,13 +196,36 @@ class Sweep:
         runner = ChunkRunner(self)
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
             making = pool.submit(
-                open_store, store, self, resume=False, summaries_only=summaries_only
-            )
+                open_store, store, self, resume=False, summaries_only=summaries_only,
+                fsync=fsync,
+            )  # fmt: skip
             t_compile = runner.compile(progress)
             timing, memory = _run(self, progress, _Pending(making), runner, t_compile, start)
             sink = making.result()
         sink.close(timing, memory)
         return sink
+
+
+def _repair(store, progress) -> dict:
+    """Verify the chunks a store being resumed has flagged done, and clear the flags of
+    those that fail, so that the run redoes them (`SweepStore.repair`); says which on
+    ``progress``. Returns the figures for the run's timing."""
+    start = time.perf_counter()
+    check = store.repair()
+    for i, why in sorted(check.corrupt.items()):
+        n = len(check.members([i]))
+        progress.message(f"--resume: chunk {i} ({n} members) is corrupt, redoing it: {why}")
+    if not check.checksums and check.verified:
+        progress.message(
+            f"--resume: {store.path} has no checksums (written by an older mole_jax): its "
+            f"{len(check.verified)} chunk(s) done were checked for readability only"
+        )
+    return {
+        "verify_s": time.perf_counter() - start,
+        "verified_chunks": len(check.verified),
+        "redone_chunks": len(check.corrupt),
+        "checksums": check.checksums,
+    }
 
 
 class _Pending:
@@ -325,6 +355,7 @@ def sweep(
     order: str = "given",
     workers: int | None = None,
     scheduler: str | None = None,
+    fsync: bool = True,
 ):
     """Run a parametric sweep and return its results as an `xarray.Dataset`.
 
@@ -344,7 +375,12 @@ def sweep(
       finishes, so memory holds one chunk, and the dataset is read from it (lazily);
       None: the results are held in memory.
     - `resume`: continue the ``store`` an interrupted run of this same sweep left,
-      running only the chunks not yet in it (`SweepError` if it was another sweep's).
+      running only the chunks not yet in it (`SweepError` if it was another sweep's);
+      the chunks it holds are verified against their checksums first, and those that
+      fail (cut short, altered, missing) run again.
+    - `fsync`: sync each chunk's files to disk before flagging it done (default), so
+      that a flag survives a power loss only with its data; False is faster, and
+      durable against a killed process only.
     - `summaries_only`: per-member variables only, no trajectories (default: the spec's
       ``summaries_only``, False).
     - `order`: ``"given"`` (default: chunks in member order, where a grid's neighbours,
@@ -382,6 +418,7 @@ def sweep(
         summaries_only=summaries_only,
         workers=workers,
         scheduler=scheduler,
+        fsync=fsync,
     )
 
 

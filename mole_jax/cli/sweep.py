@@ -1,5 +1,6 @@
 """``mole-jax sweep SWEEP.toml [--out DIR] [--force] [--quiet] [--resume] [--summaries-only]
-[--netcdf/--no-netcdf]``: a batched sweep, streamed to a zarr store."""
+[--netcdf/--no-netcdf] [--no-fsync]``: a batched sweep, streamed to a zarr store;
+``mole-jax sweep --verify DIR``: check a sweep's store."""
 
 import argparse
 import pathlib
@@ -33,8 +34,19 @@ max_F_over_P, rms_error, max_P, work, status, ...), sweep_depth.png (Rc/R and F/
 against depth per member) and sweep_metrics.png (metrics against the swept values; the
 plots with trajectories under 200 MB). A member whose solver fails does not fail the
 others; its status says why.
+
+Each chunk's files are synced to disk before the chunk is marked done, and a checksum
+(size and CRC-32) of each is recorded with the mark: --resume verifies every chunk marked
+done and runs again any that fail (a file cut short, altered or missing). --verify DIR
+checks a store without running anything (DIR: an output folder, or its sweep.zarr) and
+lists the chunks done, missing and corrupt, with the members they hold; its exit status
+is 0 if every chunk is done and verified, 1 if any is missing or corrupt (--resume redoes
+them), 2 if DIR holds no sweep store.
 """
 
+#: Exit status of ``--verify`` for a store with chunks missing or corrupt (0: clean; 2, as
+#: for any bad input: no sweep store there).
+VERIFY_FAILED = 1
 #: Members' plan warnings shown after the sweep (the rest are in sweep.nc).
 _SHOWN_WARNINGS = 3
 #: ``sweep.nc`` is written (and the dataset loaded for the plots) below this size, bytes.
@@ -54,8 +66,9 @@ def add_parser(sub) -> None:
     p.add_argument(
         "sweep_file",
         type=pathlib.Path,
+        nargs="?",
         metavar="SWEEP.toml",
-        help="run configuration plus a [sweep] table",
+        help="run configuration plus a [sweep] table (not with --verify)",
     )
     add_output_arguments(p)
     # The zarr store: streamed, resumable, summaries only.
@@ -63,13 +76,31 @@ def add_parser(sub) -> None:
         "--resume",
         action="store_true",
         help="continue the sweep an interrupted run left in --out DIR (DIR/sweep.zarr): run "
-        "only its chunks not yet written; refused if DIR's store is another sweep's",
+        "only its chunks not yet written, and again those that fail verification against "
+        "their checksums; refused if DIR's store is another sweep's",
     )
     p.add_argument(
         "--summaries-only",
         action="store_true",
         help="keep per-member summaries only (final_x, max_F_over_P, ..., status), no "
         "trajectories: for very large sweeps (also [sweep] summaries_only = true)",
+    )
+    p.add_argument(
+        "--verify",
+        type=pathlib.Path,
+        metavar="DIR",
+        help="check the sweep store in DIR (an output folder, or its sweep.zarr) against "
+        "its checksums, run nothing, and list the chunks done, missing and corrupt and "
+        f"their members; exit status 0 if all are done and verified, {VERIFY_FAILED} if "
+        "not, 2 if DIR holds no store",
+    )
+    p.add_argument(
+        "--no-fsync",
+        dest="fsync",
+        action="store_false",
+        help="do not sync each chunk's files to disk before marking it done: faster, but "
+        "a power loss or system crash may then lose chunks (--resume finds and redoes "
+        "them); a killed process loses none either way",
     )
     p.add_argument(
         "--netcdf",
@@ -122,6 +153,10 @@ def run(args) -> int:
     )
     from .._sweep._sweep import preload_zarr
 
+    if args.verify is not None:
+        return verify(args.verify, quiet=args.quiet)
+    if args.sweep_file is None:
+        raise OutputError("sweep: give a sweep file (SWEEP.toml), or --verify DIR")
     preload_zarr()  # the store's library, while the sweep file is read and validated
 
     if args.resume:
@@ -156,7 +191,12 @@ def run(args) -> int:
         k: getattr(args, k) for k in ("workers", "scheduler") if getattr(args, k, None) is not None
     }
     result = sw.run_to_store(
-        store, meter, resume=args.resume, summaries_only=summaries_only, **options
+        store,
+        meter,
+        resume=args.resume,
+        summaries_only=summaries_only,
+        fsync=args.fsync,
+        **options,
     )
     summaries_only = result.summaries_only
     small = dataset_bytes(sw, summaries_only) < _NETCDF_AUTO_BYTES
@@ -197,9 +237,73 @@ def run(args) -> int:
             else ""
         )
         + (f"; {resumed} chunk(s) were already in the store" if resumed else "")
+        + (
+            f"; {timing['redone_chunks']} chunk(s) failed verification and were run again"
+            if timing.get("redone_chunks")
+            else ""
+        )
     )
     _print_warnings(result, "sweep.nc" if netcdf else STORE_NAME)
     return 0
+
+
+def verify(folder: pathlib.Path, quiet: bool = False) -> int:
+    """``--verify DIR``: report the state of the store in ``folder`` (an output folder or
+    the store itself) on stdout; 0 if every chunk is done and verified, `VERIFY_FAILED`
+    if not. `StoreError` (exit status 2) if it holds no sweep store."""
+    import numpy as np
+
+    from .._sweep import STORE_NAME, StoreError, verify_store
+
+    path = folder / STORE_NAME if (folder / STORE_NAME).is_dir() else folder
+    if not (path / "zarr.json").is_file():
+        raise StoreError(f"--verify: {folder} holds no sweep store ({STORE_NAME})")
+    check = verify_store(path)
+    members = int(np.count_nonzero(check.rows >= 0))
+    how = "CRC-32 checksums" if check.checksums else "no checksums (an older mole_jax)"
+    print(
+        f"{path}: {check.num_chunks} chunk(s) of {check.chunk_size} members, {members} "
+        f"members; {how}"
+    )
+    done = "done and verified" if check.checksums else "done and readable (unverified)"
+    print(
+        f"  {len(check.verified)} {done}, {len(check.missing)} missing, "
+        f"{len(check.corrupt)} corrupt"
+    )
+    if not quiet:
+        for i, why in sorted(check.corrupt.items()):
+            print(f"  corrupt: chunk {i} (members {_members(check.members([i]))}): {why}")
+        if check.missing:
+            held = _members(check.members(check.missing))
+            print(f"  missing: chunk(s) {_listed(check.missing)} (members {held})")
+    if check.clean:
+        return 0
+    bad = check.members([*check.missing, *check.corrupt])
+    print(
+        f"  {len(bad)} member(s) affected; mole-jax sweep SWEEP.toml --out {folder} --resume "
+        "runs them"
+    )
+    return VERIFY_FAILED
+
+
+def _listed(items, shown: int = 8) -> str:
+    """``1, 4, 7, ... (20 in all)``: the first ``shown`` of ``items``."""
+    items = [str(i) for i in items]
+    more = f", ... ({len(items)} in all)" if len(items) > shown else ""
+    return ", ".join(items[:shown]) + more
+
+
+def _members(members) -> str:
+    """Members as ranges: ``0-127, 256-300``, or the first few and a count."""
+    members = sorted(int(m) for m in members)
+    ranges, start = [], None
+    for k, m in enumerate(members):
+        if start is None:
+            start = m
+        if k + 1 == len(members) or members[k + 1] != m + 1:
+            ranges.append(str(start) if start == m else f"{start}-{m}")
+            start = None
+    return _listed(ranges, shown=4)
 
 
 def _member_label(values: dict, i: int) -> str:
