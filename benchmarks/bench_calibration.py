@@ -13,7 +13,9 @@ Variants (``--variants``): ``default`` (the study as shipped: Levenberg-Marquard
 profile likelihoods of the poorly determined parameters), ``lm`` (``profile = "none"``:
 the fit and its statistics alone), ``lbfgs`` and ``adam`` (``optimizer = ...``,
 ``profile = "none"``). For each: wall time, steps, final loss, converged, and the loss
-against the best any variant found. ``--source DIR`` runs another checkout of mole_jax
+against the best any variant found, and the time to the fit itself (the wall time less
+the statistics and profiles after it, from ``fit.json``'s ``phase_wall_s``): the default
+output against the fit alone. ``--source DIR`` runs another checkout of mole_jax
 (e.g. an older commit, for before/after numbers on the same machine: ``git archive
 <commit> | tar -x -C DIR``); variants whose keys that checkout does not know are skipped.
 
@@ -72,12 +74,16 @@ def run_cli(study: pathlib.Path, out: pathlib.Path, cache: pathlib.Path, source)
     t0 = time.perf_counter()
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    if done.returncode != 0:
+    # 4: partial (the fit is written, an analysis of it failed: analysis_errors).
+    if done.returncode not in (0, 4):
         return {"error": (done.stderr or done.stdout).strip().splitlines()[-1:], "wall_s": wall}
     doc = json.loads((out / "fit.json").read_text())
     return {
         "wall_s": wall,
         "fit_wall_s": doc.get("wall_time_s"),
+        # Within the process: to the fit (compiling included), then the rest.
+        "phase_wall_s": doc.get("phase_wall_s"),
+        "analysis_errors": doc.get("analysis_errors") or {},
         "steps": doc["steps"],
         "evaluations": doc.get("evaluations"),
         "loss_final": doc["loss_final"],
@@ -134,18 +140,29 @@ def main() -> None:
 def table(doc: dict) -> list[str]:
     """One run of the benchmark as a markdown table."""
     best = doc["best_loss"]
-    out = ["| variant | optimizer | cold wall [s] | warm wall [s] | steps | final loss | "
-           "loss / best | converged |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    out = ["| variant | optimizer | cold wall [s] | cold to the fit [s] | warm wall [s] | "
+           "warm to the fit [s] | steps | final loss | loss / best | converged |",
+           "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in doc["results"]:
         c, w = r["cold"], r["warm"]
         if "error" in c:
-            out.append(f"| {r['variant']} | error: {c['error']} | | | | | | |")
+            out.append(f"| {r['variant']} | error: {c['error']} | | | | | | | | |")
             continue
         ratio = c["loss_final"] / best if best else float("nan")
-        out.append(f"| {r['variant']} | {c['optimizer']} | {c['wall_s']:.1f} | "
-                   f"{w.get('wall_s', float('nan')):.1f} | {c['steps']} | {c['loss_final']:.4g} "
-                   f"| {ratio:.4g} | {c['converged']} |")  # fmt: skip
+        failed = f" (failed: {', '.join(c['analysis_errors'])})" if c.get("analysis_errors") else ""
+        out.append(f"| {r['variant']} | {c['optimizer']} | {c['wall_s']:.1f} | {_to_fit(c)} | "
+                   f"{w.get('wall_s', float('nan')):.1f} | {_to_fit(w)} | {c['steps']} | "
+                   f"{c['loss_final']:.4g} | {ratio:.4g} | {c['converged']}{failed} |")  # fmt: skip
     return out
+
+
+def _to_fit(run: dict) -> str:
+    """Seconds from the process's start to the fit: the wall time less what the process
+    spent after the fit (statistics, profiles), where the run reports its phases."""
+    phases = run.get("phase_wall_s")
+    if not phases or "wall_s" not in run:
+        return "n/a"
+    return f"{run['wall_s'] - phases['statistics'] - phases['profiles']:.1f}"
 
 
 def write_section() -> None:

@@ -179,9 +179,11 @@ def test_progress_meter_and_callback(reference, recovery, optimizer):
     meter = _RecordingMeter()
     mj.calibrate(refs, FITTED, steps=3, progress=meter, optimizer=optimizer, profile="none")
     kinds = [e[0] for e in meter.events]
-    # Compiling, optimising (with a total) and, for L-BFGS, the statistics' Jacobian.
+    # Compiling, optimising (with a total), for L-BFGS the statistics' Jacobian, and the
+    # statistics themselves: every phase has its line.
     label = "optimising (Levenberg-Marquardt)" if optimizer == "lm" else "optimising"
-    assert kinds.count("init") == kinds.count("close") == (2 if optimizer == "lm" else 3)
+    assert kinds.count("init") == kinds.count("close") == (3 if optimizer == "lm" else 4)
+    assert meter.events[-2][1].startswith("statistics")
     assert ("init", label, 3) in meter.events
     steps = [e for e in meter.events if e[0] == "step"]
     assert [e[1] for e in steps] == [1, 2, 3] and all(e[2].startswith("loss ") for e in steps)
@@ -193,12 +195,13 @@ def test_progress_meter_and_callback(reference, recovery, optimizer):
 
 def test_compiles_once(recovery, traces_before):
     # All fits of this file (same structure, new values) used one trace of the loss, and
-    # one compilation of the residuals' Jacobian per batch size: 1 (fits, statistics) and
-    # 9 (the profiles' grid).
+    # one compilation of the residuals' Jacobian, for one point: the fits, the statistics
+    # and the profiles (whose grid points run one at a time on it, not as a batch of 9
+    # that would compile a second program).
     traces = _traces()
     assert traces["loss_and_grad"] - traces_before["loss_and_grad"] == 1
     shapes = {s[0][0] for s in _problem.evaluation_program.structures() if s[0][0][1] == 4}
-    assert shapes <= {(1, 4), (9, 4)}, shapes
+    assert shapes == {(1, 4)}, shapes
     assert traces["evaluation"] - traces_before["evaluation"] <= len(shapes)
 
 
@@ -432,7 +435,13 @@ def test_load_study(study_dir):
 def test_cli_writes_fit_json(study_dir, recovery, capsys):
     study = _study(study_dir)
     out = study_dir / "out"
-    assert mj.cli.main(["calibrate", str(study), "--out", str(out), "--quiet"]) == 0
+    assert mj.cli.main(["calibrate", str(study), "--out", str(out)]) == 0
+    # Every phase has its line with its time, and the last line accounts for the total.
+    captured = capsys.readouterr()
+    err = captured.err
+    for phase in ("compiling", "optimising", "statistics", "plots", "report and fit.json"):
+        assert f"... {phase}" in err, (phase, err)
+    assert err.count("done in") >= 5 and "s in all:" in err.splitlines()[-1], err
     doc = json.loads((out / "fit.json").read_text())
     for key in (
         "parameters",
@@ -452,7 +461,83 @@ def test_cli_writes_fit_json(study_dir, recovery, capsys):
     assert isinstance(doc["warnings"], list) and len(doc["loss_history"]) == doc["steps"] + 1
     assert doc["loss_final"] <= doc["loss_initial"]
     assert (out / "loss_history.png").is_file() and (out / "fit_data.png").is_file()
-    assert "wrote" in capsys.readouterr().out
+    assert doc["analysis_errors"] == {}
+    assert "wrote" in captured.out
+
+
+def test_cli_plot_that_raises_keeps_the_fit(study_dir, recovery, capsys, monkeypatch):
+    # A plot that cannot be drawn: fit.json (with the fit), fit.html and the figures
+    # drawn before it are written; the plots are marked failed; exit status 4.
+    def broken(*args, **kwargs):
+        raise RuntimeError("no renderer")
+
+    monkeypatch.setattr(cal._result, "_plot_profiles", broken)
+    study = _study(study_dir, fit='profile = ["damping.ctheta"]')
+    out = study_dir / "out"
+    code = mj.cli.main(["calibrate", str(study), "--out", str(out), "--quiet"])
+    captured = capsys.readouterr()
+    assert code == mole_jax.cli.calibrate.PARTIAL == 4, captured.err
+    doc = json.loads((out / "fit.json").read_text())
+    assert set(doc["parameters"]) == set(FITTED) and doc["loss_final"] <= doc["loss_initial"]
+    assert doc["std_error"]["damping.ctheta"] is not None
+    (pr,) = doc["profiles"]  # the profile itself was computed; only its figure failed
+    assert pr["parameter"] == "damping.ctheta"
+    assert list(doc["analysis_errors"]) == ["plots"]
+    assert "RuntimeError: no renderer" in doc["analysis_errors"]["plots"]
+    assert "warning: plots failed: RuntimeError: no renderer" in captured.err
+    assert (out / "fit_data.png").is_file() and not (out / "profiles.png").exists()
+    page = (out / "fit.html").read_text()
+    assert "Analyses that failed" in page and "no renderer" in page
+
+
+def test_nan_jacobian_at_the_fit_keeps_the_fit(reference, recovery, monkeypatch):
+    # A NaN row in the Jacobian at the fitted values (the run reports ok): the statistics
+    # cannot be computed, and need not be: the fit is returned with the statistics, and
+    # the profiles that need them, marked failed; nothing reaches LAPACK, nothing raises.
+    evaluate = _problem.CalibrationProblem.evaluate
+
+    def nan_row(self, u):
+        ev = evaluate(self, u)
+        jac, jac_log = ev.jac.copy(), ev.jac_log.copy()
+        jac[:, 7, 1] = jac_log[:, 7, 1] = np.nan
+        return ev._replace(jac=jac, jac_log=jac_log)
+
+    monkeypatch.setattr(_problem.CalibrationProblem, "evaluate", nan_row)
+    r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED, optimizer="lbfgs",
+                     steps=3, progress=False)  # fmt: skip
+    assert r.steps == 3 and r.loss_final < r.loss_initial
+    assert set(r.parameters) == set(FITTED) and all(np.isfinite(r.values))
+    assert set(r.analysis_errors) == {"statistics", "profiles"}
+    assert "NonFiniteError" in r.analysis_errors["statistics"]
+    assert "ref0.y" in r.analysis_errors["statistics"]  # row 7: the second sample's y
+    assert all(e is None for e in r.errors) and r.profiles == []
+    assert any("statistics failed" in w for w in r.warnings)
+    doc = r.to_json()
+    json.dumps(doc, allow_nan=False)  # JSON-ready: the NaN decrement is null
+    assert doc["gauss_newton_decrement"] is None and doc["analysis_errors"] == r.analysis_errors
+
+
+def test_failed_profile_is_marked_and_the_others_kept(reference, recovery, monkeypatch):
+    # One profile raising (the LinAlgError of issue 21, here injected where the profile
+    # sets up its grid: the SVD of the Gauss-Newton model's pseudo-inverse) costs that
+    # profile only: the fit, the statistics and the other profile are returned, and the
+    # failure is named with its reason.
+    start = cal._calibrate._conditional_start
+
+    def failing(problem, h, q_fit, j, value):
+        if problem.names[j] == "control.kp[0]":
+            raise np.linalg.LinAlgError("SVD did not converge")
+        return start(problem, h, q_fit, j, value)
+
+    monkeypatch.setattr(cal._calibrate, "_conditional_start", failing)
+    profiled = ["control.kp[0]", "damping.ctheta"]
+    r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED, optimizer="lbfgs",
+                     steps=3, progress=False, profile=profiled)  # fmt: skip
+    assert [p["parameter"] for p in r.profiles] == ["damping.ctheta"]
+    assert list(r.analysis_errors) == ["profile of control.kp[0]"]
+    assert r.analysis_errors["profile of control.kp[0]"].startswith("LinAlgError: SVD did not")
+    assert r.std_error["control.kp[0]"] is not None and r.loss_final < r.loss_initial
+    assert any("profile of control.kp[0] failed" in w for w in r.warnings)
 
 
 def _bad_cases(d, reference):
@@ -485,6 +570,8 @@ def _bad_cases(d, reference):
         "bad loss": dict(fit='loss = "l1"'),
         "bad optimizer": dict(fit='optimizer = "sgd"'),
         "steps not an integer": dict(fit="steps = 2.5"),
+        "profile_range not a factor": dict(fit="profile_range = 0.5"),
+        "profile_range not a number": dict(fit='profile_range = "wide"'),
         "bad bounds": dict(fit='[fit.bounds]\n"damping.cx" = [50.0, 100.0]'),
     }
 

@@ -3,12 +3,13 @@
 the model that has two minima."""
 
 import math
+import types
 
 import numpy as np
 import pytest
 
 import mole_jax as mj
-from mole_jax._calibrate import _lm, _multistart, _profile
+from mole_jax._calibrate import _lm, _multistart, _profile, _statistics
 from mole_jax._calibrate._convergence import Convergence
 from mole_jax._progress import QuietProgressMeter
 
@@ -83,6 +84,86 @@ def test_lm_steps_back_from_failed_runs():
     np.testing.assert_allclose(trace.u[0], [1.0, 1.0], atol=1e-5)
 
 
+@pytest.mark.parametrize("bad", [np.nan, 1e200])
+def test_lm_rejects_trials_with_a_non_finite_jacobian(bad):
+    # Trials at 1.05 < x < 1.15 (between the start and the minimum, at a lower loss) have
+    # a NaN Jacobian row, or one so large that J^T J overflows, although their run
+    # reports ok and their loss is finite (a stiff solve whose tangents blew up): they
+    # are rejected like a failed run, nothing raises, and the fit never stands on such a
+    # point.
+    def nan_row(u):
+        ev = _rosenbrock(u)
+        jac = ev.jac.copy()
+        jac[(u[:, 0] > 1.05) & (u[:, 0] < 1.15), 0, :] = bad
+        return ev._replace(jac=jac, jac_log=jac)
+
+    starts = np.array([[1.3, 1.69], [1.3, 1.69]])
+    trace = _lm.levenberg_marquardt(nan_row, starts, _lm.LeastSquares(np.ones(2)), 200,
+                                    Convergence(), QuietProgressMeter())  # fmt: skip
+    assert np.all(np.abs(trace.evaluation.jac) < 1e100) and np.all(np.isfinite(trace.value))
+    assert not np.any((trace.u[:, 0] > 1.05) & (trace.u[:, 0] < 1.15)), trace.u
+    assert trace.value[0] < 0.09  # it did move from the start (loss 0.09)
+    assert np.all(np.diff(trace.history[0]) <= 0)
+
+
+def test_lm_member_failing_at_its_start_is_reported_not_stepped():
+    # A profile grid point whose solve fails: its residuals and Jacobian are NaN (or inf)
+    # and its ok flag false. Its NaN Gauss-Newton model must not reach LAPACK (the SVD
+    # of np.linalg.lstsq does not converge on it: the crash of issue 21); the other
+    # members are fitted as if it were not there.
+    starts = np.array([[-1.2, 1.0], [5.0, 5.0], [2.0, -1.0], [7.0, 7.0]])
+
+    def failing(u):
+        ev = _rosenbrock(u)
+        bad, huge = (u[:, 0] > 4.0) & (u[:, 0] < 6.0), u[:, 0] > 6.0
+        res, jac = ev.res.copy(), ev.jac.copy()
+        res[bad] = np.nan
+        jac[bad] = np.inf
+        jac[huge] = 1e200  # finite, and reported ok, but J^T J overflows
+        return ev._replace(res=res, jac=jac, jac_log=jac, ok=~bad)
+
+    rule = Convergence(ftol=1e-12, gtol=1e-12)
+    trace = _lm.levenberg_marquardt(failing, starts, _lm.LeastSquares(np.ones(2)), 200, rule,
+                                    QuietProgressMeter())  # fmt: skip
+    np.testing.assert_allclose(trace.u[[0, 2]], np.ones((2, 2)), atol=1e-6)
+    np.testing.assert_array_equal(trace.u[[1, 3]], starts[[1, 3]])
+    assert trace.reasons[1] == trace.reasons[3] == _lm.START_FAILED
+    assert trace.converged[[0, 2]].all() and not trace.converged[[1, 3]].any()
+    assert trace.feasible.tolist() == [True, False, True, False]
+
+
+def test_gn_decrement_and_step_of_a_non_finite_model_do_not_raise():
+    h = np.stack([np.eye(2), np.full((2, 2), np.nan), np.where(np.eye(2) > 0, np.inf, 0.0)])
+    g = np.array([[1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    dec = _lm.gn_decrement(h, g, np.array([2.0, 1.0, 1.0]))
+    assert dec[0] == pytest.approx(0.5) and np.isnan(dec[1:]).all()
+    # No Gauss-Newton model: not below any tolerance, so never "converged" on it.
+    assert not np.any(dec[1:] < 1.0)
+    dec = _lm.gn_decrement(h[:1], g[:1], np.array([np.nan]))
+    assert np.isnan(dec).all()
+    # The damped step of such a member is zero: its trial is its current point, which
+    # does not lower the loss (a rejection).
+    d = np.ones((3, 2))
+    step = _lm._solve(h, d, np.ones(3), g)
+    assert np.all(np.isfinite(step)) and np.all(step[1:] == 0.0) and np.any(step[0] != 0.0)
+
+
+def test_statistics_refuse_a_non_finite_jacobian_row():
+    # One reference of 4 times, all six channels used: a NaN in one Jacobian row (its
+    # theta at the third time) raises `NonFiniteError` naming the reference and channel,
+    # before anything reaches LAPACK; the same point without it has statistics.
+    ref = types.SimpleNamespace(name="push", ts=np.arange(4.0), weight=1.0, mask=np.ones((4, 6)))
+    rng = np.random.default_rng(0)
+    jac, res = rng.standard_normal((24, 2)), 0.01 * rng.standard_normal(24)
+    args = ([ref], [24.0], "l2", 0.1, np.array([1.0, 2.0]), ["a", "b"])
+    stats = _statistics.statistics(jac, res, *args)
+    assert all(e is not None and math.isfinite(e) for e in stats.errors)
+    jac[2 * 6 + 2, 1] = np.nan
+    with pytest.raises(_statistics.NonFiniteError, match=r"1 residual row.*push\.theta"):
+        _statistics.statistics(jac, res, *args)
+    assert issubclass(_statistics.NonFiniteError, mj.SimulationError)
+
+
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_lm_robust_losses_decrease_and_converge(loss):
     # Line fit with one gross outlier: the robust fit stays near the clean line.
@@ -140,6 +221,32 @@ def test_profile_interval_of_a_parabola_is_the_wald_interval():
 def test_grid_respects_bounds():
     values = _profile.grid(99.0, None, 10.0, 100.0, 9)
     assert values.min() > 10.0 and values.max() < 100.0 and 99.0 in values
+
+
+def test_grid_stays_within_the_plausible_range():
+    # +-3 standard errors of a gain with relative error 2.4 span a factor 1,000 either
+    # way; the grid stops at the plausible range (30 by default, or the study's).
+    values = _profile.grid(50.0, 2.4, 0.0, math.inf, 9)
+    assert values.min() == pytest.approx(50.0 / _profile.PROFILE_RANGE)
+    assert values.max() == pytest.approx(50.0 * _profile.PROFILE_RANGE)
+    assert _profile.PROFILE_RANGE == 30.0
+    values = _profile.grid(50.0, None, 0.0, math.inf, 9, max_factor=5.0)
+    assert values.min() == pytest.approx(10.0) and values.max() == pytest.approx(250.0)
+    # A well-determined parameter keeps its +-3 sd grid.
+    values = _profile.grid(50.0, 0.01, 0.0, math.inf, 9)
+    assert values.max() == pytest.approx(50.0 * math.exp(0.03))
+
+
+def test_profile_marks_infeasible_grid_points():
+    # Grid points whose run failed have no chi2: marked, left out of the interval, and
+    # the explored range is that of the points that were solved.
+    values = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    chi2 = np.array([np.nan, 10.0, 0.0, 10.0, 7457.0])
+    ok = np.array([False, True, True, True, False])
+    pr = _profile.summarise("k", values, chi2, ok, 3.0, 0.1, 0.0)
+    assert pr["infeasible"] == [1.0, 5.0] and pr["explored"] == [2.0, 4.0]
+    assert pr["delta_chi2"][0] is None and pr["delta_chi2"][-1] is None
+    assert pr["bounded"]
 
 
 def test_optima_of_equal_loss_are_told_apart_by_the_gauss_newton_model():

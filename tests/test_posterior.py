@@ -239,3 +239,58 @@ def test_cli_posterior_refuses_a_bad_table_before_any_work(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert code == 2 and "posterior.chains" in err and len(err.splitlines()) == 1, err
         assert not out.exists()
+
+
+_RUN_TOML = """\
+gravity = "moon"
+[soil]
+model = "constant"
+k1 = 10.0
+k2 = 5.0
+[damping]
+cx = 10.0
+cy = 10.0
+ctheta = 10.0
+[drive]
+thrust = 20.0
+lateral = 0.05
+torque = 0.02
+duration = 2.0
+[solver]
+method = "tsit5"
+"""
+
+
+def test_cli_posterior_whose_chains_diverge_keeps_the_fit(problem, posterior, tmp_path, capsys):
+    # The [posterior] table claims a noise level of 1e-12 m on x, far below the fit's
+    # residuals (about 1e-5 m), and warmup 0 keeps the step size at its start: nearly
+    # every NUTS transition diverges (measured: 93 of 100; none with the estimated
+    # noise), so no chain explores the posterior. The posterior is marked failed, the
+    # fit is written, and the exit status says the run was partial. (The study has the
+    # structure of `problem`, whose fit and sampler programs are already compiled.)
+    assert TRUTH["damping"] == {"cx": 10.0, "cy": 10.0, "ctheta": 10.0}  # as _RUN_TOML
+    data = _data(problem)
+    cols = ["t", "x", "y", "theta"]
+    np.savetxt(tmp_path / "push.csv", np.stack([data[c] for c in cols], axis=1), delimiter=",",
+               header=",".join(cols), comments="")  # fmt: skip
+    (tmp_path / "run.toml").write_text(_RUN_TOML)
+    (tmp_path / "study.toml").write_text(
+        '[fit]\nparameters = ["damping.cx", "damping.ctheta"]\nprofile = "none"\n'
+        '[fit.bounds]\n"damping.cx" = [0.0, 50.0]\n"damping.ctheta" = [1.0, 100.0]\n'
+        f"[posterior]\nchains = {CHAINS}\nwarmup = 0\ndraws = 25\n"
+        "noise = { push = { x = 1e-12 } }\n"
+        '[[reference]]\nconfig = "run.toml"\ndata = "push.csv"\nname = "push"\n'
+    )
+    out = tmp_path / "out"
+    code = mj.cli.main(["calibrate", str(tmp_path / "study.toml"), "--out", str(out), "--quiet",
+                        "--posterior"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 4, err
+    doc = json.loads((out / "fit.json").read_text())
+    assert doc["converged"] and set(doc["parameters"]) == set(PARAMS)
+    assert all(doc["std_error"][k] is not None for k in PARAMS)
+    assert list(doc["analysis_errors"]) == ["posterior"]
+    assert "diverged" in doc["analysis_errors"]["posterior"], doc["analysis_errors"]
+    assert "posterior" not in doc and not (out / "posterior.nc").exists()
+    assert "warning: posterior failed" in err
+    assert (out / "fit.html").is_file() and (out / "fit_push.png").is_file()

@@ -1,10 +1,14 @@
 """`calibrate`: check the options, build the problem, run the optimiser (from one start
 or many), compute the statistics, find outliers, profile poorly determined parameters,
-assemble the result."""
+assemble the result. Everything after the fit is a secondary analysis, isolated from the
+fit and from the others (`_Failures`): one that fails is named in ``analysis_errors``
+with its reason, and the rest is returned."""
 
 import dataclasses
 import math
+import pathlib
 import time
+import traceback
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -14,7 +18,13 @@ from .._progress import AbstractProgressMeter, QuietProgressMeter, progress_mete
 from .._simulate import SimulationError
 from ._checks import check_choice, check_integer, check_positive
 from ._convergence import Convergence, confirm
-from ._lm import Evaluation, LeastSquares, gn_decrement, levenberg_marquardt
+from ._lm import (
+    Evaluation,
+    LeastSquares,
+    evaluate_one_at_a_time,
+    gn_decrement,
+    levenberg_marquardt,
+)
 from ._multistart import optima, starting_points
 from ._optimisers import (
     DEFAULT_LEARNING_RATE,
@@ -28,7 +38,11 @@ from ._optimisers import (
 from ._outliers import EFFICIENCY_CONSTANT, OUTLIER_THRESHOLD, find_outliers, robust_sigma
 from ._parameters import by_key, parse_key
 from ._problem import LOSSES, CalibrationProblem, build_problem
-from ._profile import grid as profile_grid, summarise as summarise_profile
+from ._profile import (
+    PROFILE_RANGE,
+    grid as profile_grid,
+    summarise as summarise_profile,
+)
 from ._references import CHANNEL_UNITS, CHANNELS, Reference
 from ._result import CalibrationResult
 from ._statistics import (
@@ -64,6 +78,7 @@ def calibrate(
     seed: int = 0,
     profile: str | Sequence[str] = "poor",
     profile_points: int = 9,
+    profile_range: float = PROFILE_RANGE,
     ftol: float = 1e-8,
     gtol: float = 1e-6,
     patience: int = 5,
@@ -97,7 +112,8 @@ def calibrate(
       the draws'. Needs ``"lm"``.
     - `profile`: profile likelihoods (`_profile`) of ``"poor"`` (default: the
       parameters whose relative standard error exceeds 1 or is undetermined),
-      ``"all"``, ``"none"``, or a list of keys; `profile_points` grid values each.
+      ``"all"``, ``"none"``, or a list of keys; `profile_points` grid values each,
+      within a factor `profile_range` (default 30) of the fitted value either way.
     - `ftol`, `gtol`, `patience`: convergence criteria (`Convergence`).
     - `checkpoints`: ``diffrax.RecursiveCheckpointAdjoint(checkpoints=...)``.
     - `progress`: True (a text meter on stderr), False (quiet), an
@@ -105,12 +121,15 @@ def calibrate(
       each accepted step.
 
     Raises `ConfigError` on bad input (before any compilation) and `SimulationError` if
-    the run fails at the starting values.
+    the run fails at the starting values. Once there is a fit, nothing after it raises:
+    a secondary analysis that fails (the statistics, outliers, multi-start bookkeeping,
+    a profile, the sensor report) is left out, with its name and reason in
+    ``analysis_errors`` and in the warnings, and everything else is returned.
     """
     start_time = time.perf_counter()
     _check_options(optimizer, loss, schedule, steps, ftol, gtol, learning_rate, patience)
     _check_extras(optimizer, robust, outlier_threshold, starts, start_spread, seed, profile,
-                  profile_points)  # fmt: skip
+                  profile_points, profile_range)  # fmt: skip
     problem = build_problem(
         references, parameters, loss=loss, robust_scale=robust_scale, transform=transform,
         bounds=bounds, frozen=frozen, checkpoints=checkpoints,
@@ -121,6 +140,7 @@ def calibrate(
     what = f"({len(problem.refs)} reference(s), {len(problem.free)} parameter(s))"
     lsq = LeastSquares(problem.row_weights(), loss, robust_scale)
     multistart = None
+    failures = _Failures(meter)
     if optimizer == "lm":
         p_starts = starting_points(problem.free, problem.p0, starts, start_spread, seed)
         u_starts = np.stack([problem.to_transformed(p) for p in p_starts])
@@ -135,7 +155,9 @@ def calibrate(
         start, final = first.member(0), trace.evaluation.member(best)
         lr0 = None
         if starts > 1:
-            multistart = _multistart_report(problem, trace, p_starts, best, lsq)
+            multistart = failures.run(
+                "multistart", lambda: _multistart_report(problem, trace, p_starts, best, lsq)
+            )
     else:
         evaluate = _Counted(problem.loss_and_grad)
         with meter.phase(f"compiling the loss and its gradient {what}"):
@@ -149,25 +171,29 @@ def calibrate(
             start, final = problem.evaluate(problem.u0), problem.evaluate(fit.point.u)
         evaluations = evaluate.calls
     p_fit = problem.to_natural(fit.point.u)
-    if not final.ok[0]:
-        raise SimulationError(
-            "the run failed (or its Jacobian is not finite) at the fitted values "
-            f"{dict(zip(problem.names, map(float, p_fit), strict=True))}"
-        )
+    # From here on the fit exists: every analysis of it is isolated (`_Failures`), so
+    # that one failing (a stiff solve, a non-finite Jacobian) leaves the others and the
+    # fit reported.
     res, preds = final.res[0], [x[0] for x in final.preds]
-    signed = [c.signed for c in problem.free]
-    stats = statistics(final.jac_log[0], res, problem.refs, problem.counts, lsq.loss,
-                       lsq.delta, p_fit, problem.names, signed)  # fmt: skip
-    # Whether a Gauss-Newton step could still lower the loss, within the bounds: in u,
-    # where a parameter at a bound has a vanishing column.
-    h, g = lsq.model(final.res, final.jac)
-    stats = stats._replace(decrement=float(gn_decrement(h, g, lsq.value(final.res))[0]))
+    t_fit = time.perf_counter()
+    with meter.phase("statistics (Gauss-Newton covariance, identifiability) and outliers"):
+        stats = failures.run("statistics", lambda: _fit_statistics(problem, final, lsq, p_fit))
+        outliers = failures.run(
+            "outliers", lambda: find_outliers(res, preds, problem.refs, outlier_threshold)
+        ) or []  # fmt: skip
+    if stats is None:
+        stats = _no_statistics(len(problem.names))
     converged, overturned = confirm(fit.converged, fit.reason, stats.decrement)
-    outliers = find_outliers(res, preds, problem.refs, outlier_threshold)
-    if profiled == "poor":
+    t_stats = time.perf_counter()
+    if "statistics" in failures.errors:
+        if profiled:
+            failures.skip("profiles", "not run: they need the statistics, which failed")
+        profiled = []
+    elif profiled == "poor":
         profiled = _poorly_determined(problem, stats)
     profiles = _profiles(problem, final, fit.point.u, p_fit, stats, profiled, profile_points,
-                         steps, rule, meter)  # fmt: skip
+                         profile_range, steps, rule, meter, failures)  # fmt: skip
+    t_profiles = time.perf_counter()
     warnings = [*problem.warnings, *fit.warnings, *stats.warnings, *overturned,
                 *bound_warnings(problem.free, p_fit), *_outlier_warnings(outliers, robust,
                                                                          outlier_threshold),
@@ -178,7 +204,8 @@ def calibrate(
                          outlier_threshold=outlier_threshold, starts=starts,
                          start_spread=start_spread if starts > 1 else None,
                          seed=seed if starts > 1 else None, profile=profile,
-                         profile_points=profile_points, ftol=ftol, gtol=gtol,
+                         profile_points=profile_points, profile_range=profile_range,
+                         ftol=ftol, gtol=gtol,
                          patience=patience, checkpoints=checkpoints)  # fmt: skip
     if robust:
         settings["robust_delta"] = _delta_report(problem, lsq.delta)
@@ -187,8 +214,12 @@ def calibrate(
         "jump_samples": [{"reference": r.name, **e} for r in problem.refs for e in r.jump_samples],
         "multistart": multistart,
         "profiles": profiles,
-        "sensor": _sensor_report(problem, p_fit, stats),
+        "sensor": failures.run("sensor", lambda: _sensor_report(problem, p_fit, stats)) or {},
     }
+    extras["analysis_errors"] = dict(failures.errors)
+    extras["phase_wall_s"] = {"fit": t_fit - start_time, "statistics": t_stats - t_fit,
+                              "profiles": t_profiles - t_stats}  # fmt: skip
+    warnings += failures.warnings()
     preds0 = [x[0] for x in start.preds]
     return _result(problem, parameters, fit, stats, p_fit, (preds0, preds),
                    converged=converged, warnings=warnings, evaluations=evaluations,
@@ -224,12 +255,12 @@ def _lm_fits(problem, u_starts, first, lsq, robust, steps, rule, meter, callback
 
 
 def _best(trace) -> int:
-    ok = trace.evaluation.ok & np.isfinite(trace.value)
+    ok = trace.feasible & trace.evaluation.ok & np.isfinite(trace.value)
     return int(np.argmin(np.where(ok, trace.value, np.inf)))
 
 
 def _multistart_report(problem, trace, p_starts, best, lsq) -> dict:
-    ok = trace.evaluation.ok & np.isfinite(trace.value)
+    ok = trace.feasible & trace.evaluation.ok & np.isfinite(trace.value)
     params = np.stack([problem.to_natural(u) for u in trace.u])
     h, _ = lsq.model(trace.evaluation.res, trace.evaluation.jac)
     found = optima(trace.value, ok, trace.converged, params, problem.names, trace.u, h)
@@ -269,35 +300,113 @@ def _poorly_determined(problem, stats: Statistics) -> list[str]:
             if not c.signed and (e is None or v > RELATIVE_ERROR_WARN)]  # fmt: skip
 
 
-def _profiles(problem, final: Evaluation, u_fit, p_fit, stats, names, points, steps, rule,
-              meter) -> list[dict]:  # fmt: skip
-    """Each named parameter's profile likelihood: one batched fit per parameter."""
-    if not names:
-        return []
-    sigma = residual_sigma(final.res[0], problem.refs, problem.counts, len(problem.names))
-    weights = np.where(problem.row_weights() > 0, 1.0 / sigma**2, 0.0)
-    chi2 = LeastSquares(weights)
-    chi2_fit = float(chi2.value(final.res)[0])
-    jq = final.jac_log[0]
-    h = jq.T @ (jq * weights[:, None])  # Gauss-Newton Hessian in q (log p)
-    q_fit = problem.coordinates(u_fit)[0]
-    out = []
-    for name in names:
+def _profiles(problem, final: Evaluation, u_fit, p_fit, stats, names, points, max_factor,
+              steps, rule, meter, failures) -> list[dict]:  # fmt: skip
+    """Each named parameter's profile likelihood: one batched fit per parameter, each
+    isolated (a failed one is recorded in ``failures`` and left out). Where the fit's
+    program of one point is compiled and the batch's is not, the grid points are
+    evaluated one at a time on the fit's (a second program would compile as long as the
+    fit's, and its batch runs as long as its slowest member)."""
+
+    def one(name):
+        sigma = residual_sigma(final.res[0], problem.refs, problem.counts, len(problem.names))
+        weights = np.where(problem.row_weights() > 0, 1.0 / sigma**2, 0.0)
+        chi2 = LeastSquares(weights)
+        chi2_fit = float(chi2.value(final.res)[0])
+        jq = final.jac_log[0]
+        h = jq.T @ (jq * weights[:, None])  # Gauss-Newton Hessian in q (log p)
+        q_fit = problem.coordinates(u_fit)[0]
         j = problem.names.index(name)
         c = problem.free[j]
         sd = stats.relative[j] if stats.errors[j] is not None else None
-        values = profile_grid(float(p_fit[j]), sd, c.lo, c.hi, points)
+        values = profile_grid(float(p_fit[j]), sd, c.lo, c.hi, points, max_factor)
         u_grid = np.stack([_conditional_start(problem, h, q_fit, j, v) for v in values])
         held = np.zeros(u_grid.shape, bool)
         held[:, j] = True
         # Where the fit compiled the program for one point, the profile's tail uses it.
         single = problem.evaluate if 1 in problem.batches else None
+        n = len(values)
+        one_by_one = single is not None and n not in problem.batches
+        if one_by_one:
+            with meter.phase(f"profile of {name}: its {n} grid starts, one at a time on the "
+                             "fit's program"):  # fmt: skip
+                first = evaluate_one_at_a_time(single, u_grid)
+        else:
+            # Its own line: the first profile's batch program compiles here.
+            new = "" if n in problem.batches else f" (the program for a batch of {n} compiles)"
+            with meter.phase(f"profile of {name}: its {n} grid starts{new}"):
+                first = problem.evaluate(u_grid)
         trace = levenberg_marquardt(problem.evaluate, u_grid, dataclasses.replace(chi2, held=held),
                                     steps, rule, meter, label=f"profile of {name}",
-                                    single=single)  # fmt: skip
-        ok = trace.evaluation.ok & np.isfinite(trace.value)
-        out.append(summarise_profile(name, values, trace.value, ok, float(p_fit[j]), sd, chi2_fit))
-    return out
+                                    first=first, single=single,
+                                    one_at_a_time=one_by_one)  # fmt: skip
+        ok = trace.feasible & trace.evaluation.ok & np.isfinite(trace.value)
+        return summarise_profile(name, values, trace.value, ok, float(p_fit[j]), sd, chi2_fit)
+
+    found = [failures.run(f"profile of {name}", lambda n=name: one(n)) for name in names]
+    return [pr for pr in found if pr is not None]
+
+
+class _Failures:
+    """The secondary analyses of a fit, each run isolated: one that raises is recorded
+    (name -> reason: ``analysis_errors``), announced on the meter, and its result left
+    out, so that the fit and the other analyses are still reported."""
+
+    def __init__(self, meter: AbstractProgressMeter):
+        self.meter, self.errors = meter, {}
+
+    def run(self, name: str, fn: Callable):
+        """``fn()``, or None (recorded) if it raises."""
+        try:
+            return fn()
+        except Exception as e:  # noqa: BLE001 (any failure of an analysis is reported)
+            self.skip(name, failure_reason(e))
+            return None
+
+    def skip(self, name: str, reason: str) -> None:
+        self.errors[name] = reason
+        self.meter.message(f"warning: {name} failed ({reason}); the fit and the other "
+                           "results are kept")  # fmt: skip
+
+    def warnings(self) -> list[str]:
+        return [f"{name} failed, and is not in this result: {reason} (analysis_errors)"
+                for name, reason in self.errors.items()]  # fmt: skip
+
+
+def failure_reason(e: BaseException) -> str:
+    """One line: the exception's type, its message's first line, and where it was
+    raised (the innermost frame)."""
+    text = str(e).strip().splitlines()
+    message = text[0] if text else ""
+    frames = traceback.extract_tb(e.__traceback__)
+    where = ""
+    if frames:
+        f = frames[-1]
+        module = pathlib.Path(f.filename).stem
+        where = f" (in {module}.{f.name})"
+    return f"{type(e).__name__}: {message[:300]}{where}"
+
+
+def _fit_statistics(problem, final: Evaluation, lsq: LeastSquares, p_fit) -> Statistics:
+    """The statistics at the fit, with the Gauss-Newton decrement in ``u``: whether a
+    Gauss-Newton step could still lower the loss, within the bounds (in ``u`` a
+    parameter at a bound has a vanishing column)."""
+    if not final.ok[0]:
+        raise SimulationError(
+            "the run failed (or its residuals or Jacobian are not finite) at the fitted "
+            f"values {dict(zip(problem.names, map(float, p_fit), strict=True))}"
+        )
+    signed = [c.signed for c in problem.free]
+    stats = statistics(final.jac_log[0], final.res[0], problem.refs, problem.counts, lsq.loss,
+                       lsq.delta, p_fit, problem.names, signed)  # fmt: skip
+    h, g = lsq.model(final.res, final.jac)
+    return stats._replace(decrement=float(gn_decrement(h, g, lsq.value(final.res))[0]))
+
+
+def _no_statistics(n: int) -> Statistics:
+    """What stands for failed statistics: no errors, correlations or directions."""
+    return Statistics(errors=[None] * n, correlation=np.full((n, n), np.nan), directions=[],
+                      decrement=math.nan, warnings=[], relative=[math.inf] * n)  # fmt: skip
 
 
 def _conditional_start(problem, h, q_fit, j, value) -> np.ndarray:
@@ -353,16 +462,23 @@ def _profile_warnings(profiles) -> list[str]:
                 "fitted value (the fit minimises the study's weighted loss); the interval is "
                 "the profile's"
             )
+        bad = pr.get("infeasible") or []
+        if bad:
+            out.append(
+                f"{pr['parameter']}: {len(bad)} of the {len(pr['values'])} grid values of its "
+                f"profile could not be solved ({', '.join(f'{v:.4g}' for v in bad)}): left out "
+                "of the profile (infeasible)"
+            )
         if lo is not None and hi is not None:
             continue
         side = {(True, False): "below", (False, True): "above"}.get(
             (lo is None, hi is None), "on either side"
         )
         shown = [("open" if v is None else f"{v:.4g}") for v in (lo, hi)]
+        a, b = ("none" if v is None else f"{v:.4g}" for v in pr["explored"])
         out.append(
             f"{pr['parameter']}: the profile likelihood does not bound it {side} within "
-            f"[{pr['explored'][0]:.4g}, {pr['explored'][1]:.4g}] (95 % interval "
-            f"[{shown[0]}, {shown[1]}])"
+            f"[{a}, {b}] (95 % interval [{shown[0]}, {shown[1]}])"
         )
     return out
 
@@ -419,7 +535,8 @@ def _lm_fit(trace, b: int, steps: int, earlier=()) -> Fit:
     return Fit(point, history, converged, reason, taken, warnings)
 
 
-def _check_extras(optimizer, robust, threshold, starts, spread, seed, profile, points):
+def _check_extras(optimizer, robust, threshold, starts, spread, seed, profile, points,
+                  max_factor):  # fmt: skip
     if not isinstance(robust, bool):
         raise ConfigError(f"robust must be true or false, got {robust!r}")
     check_positive("outlier_threshold", threshold, finite=True)
@@ -429,6 +546,9 @@ def _check_extras(optimizer, robust, threshold, starts, spread, seed, profile, p
         raise ConfigError(f"start_spread must be a factor > 1, got {spread!r}")
     check_integer("seed", seed, minimum=0)
     check_integer("profile_points", points, minimum=3)
+    check_positive("profile_range", max_factor, finite=True)
+    if not max_factor > 1:
+        raise ConfigError(f"profile_range must be a factor > 1, got {max_factor!r}")
     if isinstance(profile, str):
         check_choice("profile", profile, PROFILE_RULES)
     elif not all(isinstance(k, str) for k in profile):

@@ -24,7 +24,9 @@ minimum with a 30 % higher loss). The step is accepted
 if the loss decreases; ``lambda`` then shrinks by ``max(1/3, 1 - (2 rho - 1)^3)`` with
 ``rho`` the ratio of actual to predicted decrease (Nielsen's rule), and otherwise grows
 by ``nu`` (2, doubling on each rejection in a row). A trial whose run fails (solver
-failure, non-finite state) counts as a rejection.
+failure, non-finite state) or whose residuals or Jacobian are not finite counts as a
+rejection; a member whose start is such a point is reported and not stepped. Non-finite
+values never reach LAPACK: such members get a zero step and a NaN decrement.
 
 **Convergence** (`Convergence` options, the same as the other optimisers'): a member has
 converged when, after an accepted step, the Gauss-Newton decrement ``g^T H^+ g / L``
@@ -161,7 +163,13 @@ class Trace(NamedTuple):
     iterations: int
     evaluations: int
     warnings: list[str]
+    #: Whether each member's start could be stepped from (`finite_members`): the
+    #: others are reported (`START_FAILED`), not fitted.
+    feasible: np.ndarray
 
+
+#: The reason of a member that cannot be stepped from its start.
+START_FAILED = "the run fails at the starting values (or its Jacobian is not finite)"
 
 #: Directions of ``H`` whose curvature is below this fraction of the largest are left out
 #: of the Gauss-Newton decrement: the data do not determine them (their relative
@@ -172,24 +180,69 @@ DECREMENT_RCOND = 1e-8
 
 def gn_decrement(h: np.ndarray, g: np.ndarray, value: np.ndarray) -> np.ndarray:
     """``g^T H^+ g / L`` per member (the relative decrease of a full Gauss-Newton step),
-    over the directions `DECREMENT_RCOND` keeps."""
-    out = np.empty(len(value))
+    over the directions `DECREMENT_RCOND` keeps; NaN for a member whose ``H``, ``g`` or
+    ``L`` is not finite (a failed run: no Gauss-Newton model), which no convergence test
+    passes."""
+    out = np.full(len(value), np.nan)
     for b in range(len(value)):
-        step = np.linalg.lstsq(h[b], g[b], rcond=DECREMENT_RCOND)[0]
+        if not _finite_model(h[b], g[b], value[b]):
+            continue  # LAPACK's SVD does not converge on NaN (and prints DLASCL errors)
+        try:
+            step = np.linalg.lstsq(h[b], g[b], rcond=DECREMENT_RCOND)[0]
+        except np.linalg.LinAlgError:
+            continue
         out[b] = float(g[b] @ step) / max(float(value[b]), 1e-300)
     return out
 
 
+def _finite_model(h, g, value) -> bool:
+    return bool(np.all(np.isfinite(h)) and np.all(np.isfinite(g)) and np.all(np.isfinite(value)))
+
+
+def finite_members(ev: Evaluation, value: np.ndarray, h: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``(B,)``: the members whose run is ok and whose loss, residuals, Jacobian and
+    Gauss-Newton model ``(H, g)`` are all finite (only these may be stepped from, or
+    accepted as a trial). ``H`` is checked too: the finite but huge tangents of a stiff
+    solve overflow ``J^T J``."""
+    rows = np.all(np.isfinite(ev.res), axis=1) & np.all(np.isfinite(ev.jac), axis=(1, 2))
+    model = np.all(np.isfinite(h), axis=(1, 2)) & np.all(np.isfinite(g), axis=1)
+    return np.asarray(ev.ok, bool) & np.isfinite(value) & rows & model
+
+
+def _sanitised(h, g, good):
+    """``H`` and ``g`` with the members not ``good`` replaced by ``(I, 0)``: a zero step,
+    so that no NaN or inf reaches LAPACK (those members are not stepped anyway)."""
+    h, g = h.copy(), g.copy()
+    bad = ~good
+    h[bad] = np.eye(h.shape[-1])
+    g[bad] = 0.0
+    return h, g
+
+
 def _solve(h: np.ndarray, d: np.ndarray, lam: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """``(H + lambda diag(D)) delta = -g`` per member."""
+    """``(H + lambda diag(D)) delta = -g`` per member; a zero step where the system is
+    not finite or cannot be solved (the trial is then the current point, not a
+    decrease: a rejection)."""
     a = h + lam[:, None, None] * (d[:, :, None] * np.eye(h.shape[-1]))
-    out = np.empty_like(g)
+    out = np.zeros_like(g)
     for b in range(len(g)):
+        if not _finite_model(a[b], g[b], 0.0):
+            continue
         try:
             out[b] = -np.linalg.solve(a[b], g[b])
         except np.linalg.LinAlgError:
-            out[b] = -np.linalg.lstsq(a[b], g[b], rcond=None)[0]
+            try:
+                out[b] = -np.linalg.lstsq(a[b], g[b], rcond=None)[0]
+            except np.linalg.LinAlgError:
+                continue
+    out[~np.isfinite(out)] = 0.0
     return out
+
+
+def _model(objective: LeastSquares, ev: Evaluation):
+    """`LeastSquares.model`, quietly: members whose run failed give NaN, left unused."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        return objective.model(ev.res, ev.jac)
 
 
 def _few(active: int, batch: int) -> bool:
@@ -197,6 +250,20 @@ def _few(active: int, batch: int) -> bool:
     the 2-core machine a batch of 9 costs about 5 calls of one (0.19 s against 0.037 s
     for the joint calibration study), so up to about half the batch."""
     return batch > 1 and 0 < active <= batch // 2
+
+
+def evaluate_one_at_a_time(single: Evaluate, u: np.ndarray) -> Evaluation:
+    """The evaluation of the batch ``u`` by ``single``, one point after another."""
+    parts = [single(u[b : b + 1]) for b in range(u.shape[0])]
+
+    def cat(rows):
+        return np.concatenate(rows, axis=0)
+
+    return Evaluation(
+        cat([p.res for p in parts]), cat([p.jac for p in parts]),
+        [cat([p.preds[i] for p in parts]) for i in range(len(parts[0].preds))],
+        cat([p.ok for p in parts]), cat([p.jac_log for p in parts]),
+    )  # fmt: skip
 
 
 def _evaluate_members(single: Evaluate, u: np.ndarray, active: np.ndarray,
@@ -225,6 +292,7 @@ def levenberg_marquardt(
     first: Evaluation | None = None,
     callback: Callable | None = None,
     single: Evaluate | None = None,
+    one_at_a_time: bool = False,
 ) -> Trace:
     """Minimise `objective` from each row of ``u0`` ``(B, P)`` (see the module docstring).
 
@@ -235,14 +303,18 @@ def levenberg_marquardt(
     still active (`_few`), they are evaluated one by one with it, not as the whole batch
     (the others' trials are their current points, whose evaluation is known). A batch
     fit ends when its slowest member does, and a profile's last members creep on alone.
+    ``one_at_a_time``: evaluate the active members with ``single`` from the first
+    iteration (where the batch's own program is not compiled: it never is then).
     """
     u = np.array(u0, dtype=float, copy=True)
     n_b = u.shape[0]
     ev = first if first is not None else evaluate(u)
     calls = 0 if first is not None else 1
     value = objective.value(ev.res)
-    ok = ev.ok & np.isfinite(value)
-    h, g = objective.model(ev.res, ev.jac)
+    h, g = _model(objective, ev)
+    ok = finite_members(ev, value, h, g)
+    h, g = _sanitised(h, g, ok)
+    feasible = ok.copy()
     d = np.maximum(np.diagonal(h, axis1=1, axis2=2), 1e-300)
     lam = TAU * d.max(axis=1)
     nu = np.full(n_b, 2.0)
@@ -250,7 +322,7 @@ def levenberg_marquardt(
     converged = np.zeros(n_b, bool)
     reasons = ["step budget" if steps else "steps = 0: evaluated at the start"] * n_b
     for b in np.flatnonzero(~ok):
-        reasons[b] = "the run fails at the starting values"
+        reasons[b] = START_FAILED
     history = [[float(v)] for v in value]
     quiet = np.zeros(n_b, int)
     accepted = np.zeros(n_b, int)
@@ -272,13 +344,16 @@ def levenberg_marquardt(
             predicted = -(2 * np.einsum("bi,bi->b", g, delta)
                           + np.einsum("bi,bij,bj->b", delta, h, delta))  # fmt: skip
             trial = u + delta
-            if single is not None and _few(int(active.sum()), n_b):
+            if single is not None and (one_at_a_time or _few(int(active.sum()), n_b)):
                 tev = _evaluate_members(single, trial, active, ev)
             else:
                 tev = evaluate(trial)
             calls += 1
             tvalue = objective.value(tev.res)
-            tok = tev.ok & np.isfinite(tvalue)
+            # A trial whose run failed, or whose residuals or Jacobian are not finite,
+            # is a rejection like a loss increase: no NaN enters the model.
+            th, tg = _model(objective, tev)
+            tok = finite_members(tev, tvalue, th, tg)
             better = active & tok & (tvalue < value)
             for b in range(n_b):
                 if not active[b]:
@@ -300,8 +375,7 @@ def levenberg_marquardt(
                 u[sel] = trial[sel]
                 value[sel] = tvalue[sel]
                 ev = ev.select(tev, sel)
-                h_new, g_new = objective.model(ev.res, ev.jac)
-                h[sel], g[sel] = h_new[sel], g_new[sel]
+                h[sel], g[sel] = th[sel], tg[sel]
                 d[sel] = np.maximum(d[sel], np.diagonal(h[sel], axis1=1, axis2=2))
             decrement = gn_decrement(h, g, value)
             for b in range(n_b):
@@ -345,4 +419,5 @@ def levenberg_marquardt(
         if steps:
             best = int(np.argmin(np.where(ok, value, np.inf)))
             meter.close(f"{k} iterations, loss {value[best]:.4g}: {reasons[best]}")
-    return Trace(u, value, ev, history, converged, reasons, accepted, k, calls, warnings)
+    return Trace(u, value, ev, history, converged, reasons, accepted, k, calls, warnings,
+                 feasible)  # fmt: skip

@@ -45,6 +45,14 @@ or gradient) has log density ``-inf`` and gradient 0: NUTS rejects it (as a dive
 
 Diagnostics (ArviZ): rank-normalised split R-hat, bulk and tail ESS per parameter,
 divergences, mean acceptance rate, the step sizes, how often the tree depth hit its cap.
+
+**A diverged chain fails the posterior.** A chain more than `DIVERGED_FRACTION` (half)
+of whose draws are divergent transitions has hardly moved from its start (the noise
+level is far below the residuals, the step size far from what the posterior allows, or
+the proposals fail to solve), and draws that are not finite are no samples:
+`sample_posterior` then raises `SimulationError` naming the chains (the command reports
+the posterior as a failed analysis and keeps the fit). Fewer divergent transitions are
+a warning.
 """
 
 import dataclasses
@@ -88,6 +96,8 @@ POSTERIOR_OPTIONS: dict[str, Any] = {
 CHUNK = 25
 #: Half-width of the box in ``u`` around the start outside which the density is ``-inf``.
 U_BOX = 30.0
+#: A chain more than this fraction of whose draws are divergent transitions has diverged.
+DIVERGED_FRACTION = 0.5
 #: Diagnostic thresholds of the warnings: R-hat above, bulk or tail ESS per chain below.
 RHAT_WARN = 1.01
 ESS_PER_CHAIN_WARN = 100
@@ -839,6 +849,7 @@ def sample_posterior(
     stats = {k: rec[k] for k in ("lp", "diverging", "acceptance_rate", "energy", "n_steps",
                                  "tree_depth", "step_size")}  # fmt: skip
     stats["diverging"] = stats["diverging"].astype(bool)
+    _check_chains(stats["diverging"], p)
 
     # Diagnostics: ArviZ on the natural draws.
     import xarray as xr
@@ -890,6 +901,26 @@ def sample_posterior(
         f"{min(ess_b.values()):.0f}, {divergences} divergences"
     )
     return post
+
+
+def _check_chains(diverging: np.ndarray, p: np.ndarray) -> None:
+    """Raise `SimulationError` if a chain diverged (`DIVERGED_FRACTION`), or a draw is
+    not finite (module docstring)."""
+    fraction = diverging.mean(axis=1)
+    stuck = np.flatnonzero(fraction > DIVERGED_FRACTION)
+    bad = np.flatnonzero(~np.all(np.isfinite(p), axis=(1, 2)))
+    if stuck.size:
+        shown = ", ".join(f"{c} ({fraction[c]:.0%})" for c in stuck)
+        raise SimulationError(
+            f"chain(s) {shown} of {diverging.shape[0]} diverged: more than "
+            f"{DIVERGED_FRACTION:.0%} of their {diverging.shape[1]} draws are divergent "
+            "transitions, so they hardly moved (is the noise level far below the residuals? "
+            "raise target_accept or warmup; or do the proposals fail to solve?)"
+        )
+    if bad.size:
+        raise SimulationError(
+            f"chain(s) {', '.join(map(str, bad))} of {p.shape[0]} have non-finite draws"
+        )
 
 
 def _used(r) -> np.ndarray:

@@ -9,16 +9,24 @@ and ``sigma_k`` their (reference, channel) group's residual standard deviation a
 fit (`_statistics`), held fixed. The 95 % interval is where ``chi2(theta_j) - chi2_min <=
 3.84`` (the chi-square quantile for one degree of freedom), read off the grid by linear
 interpolation; a side where the profile never rises that far within the explored range
-(the bounds, or a factor of 100) is open (``None``): the data do not bound the parameter
+(the bounds, or the plausible range) is open (``None``): the data do not bound the parameter
 on that side. For a well-determined parameter the profile is the parabola of the
 Gauss-Newton standard error and the interval is ``p exp(+-1.96 sigma_log p)``.
 
-The grid is in ``log p`` around the fit, ``+-3`` Gauss-Newton standard deviations (at
-most a factor 100, inside the bounds; a factor 100 where undetermined): ``points - 1``
-values evenly spaced in ``log p`` and the fit itself. The other parameters start where
+The grid is in ``log p`` around the fit, ``+-3`` Gauss-Newton standard deviations, kept
+inside the bounds and inside the plausible range, a factor `PROFILE_RANGE` (30; the
+study's ``profile_range``) either way of the fit (the whole range where undetermined):
+``points - 1`` values evenly spaced in ``log p`` and the fit itself. The range keeps the
+grid where the model can be solved: +-3 standard errors of a poorly determined gain
+(relative error 2.4) span a factor 1,000, where solves are stiff or fail. Only
+parameters with a log grid are profiled (sensor offsets and biases, which may have
+either sign, are not). The other parameters start where
 the fit's Gauss-Newton model says they compensate (along a valley, the valley), inside
 their bounds. Every grid point is one member of a batched Levenberg-Marquardt fit with
-the parameter held (`_lm`): one compiled program for the whole profile.
+the parameter held (`_lm`): one compiled program for the whole profile. A grid point
+whose run fails (or whose Jacobian is not finite) at its start is infeasible: it is not
+fitted, its ``delta_chi2`` is ``None`` and it is listed in ``infeasible``; the interval
+and the explored range are read off the feasible points.
 """
 
 import math
@@ -27,13 +35,18 @@ import numpy as np
 
 #: chi-square quantile (1 degree of freedom) of the 95 % profile interval.
 CHI2_95 = 3.841458820694124
-_MAX_SPAN = math.log(100.0)
+#: The default plausible range of a profile (the study's ``profile_range``): its grid
+#: stays within this factor of the fitted value either way.
+PROFILE_RANGE = 30.0
 
 
-def grid(p: float, sd_log: float | None, lo: float, hi: float, points: int) -> np.ndarray:
-    """``points`` natural values of a parameter around its fitted value ``p``."""
-    span = _MAX_SPAN if sd_log is None or not math.isfinite(sd_log) else 3 * sd_log
-    span = min(max(span, 1e-9), _MAX_SPAN)
+def grid(p: float, sd_log: float | None, lo: float, hi: float, points: int,
+         max_factor: float = PROFILE_RANGE) -> np.ndarray:  # fmt: skip
+    """``points`` natural values of a parameter around its fitted value ``p``, within a
+    factor ``max_factor`` of it and inside ``(lo, hi)``."""
+    max_span = math.log(max_factor)
+    span = max_span if sd_log is None or not math.isfinite(sd_log) else 3 * sd_log
+    span = min(max(span, 1e-9), max_span)
     log_lo = math.log(lo + 1e-6 * (p - lo)) if lo > 0 else -math.inf
     log_hi = math.log(hi - 1e-6 * (hi - p)) if math.isfinite(hi) else math.inf
     a = max(math.log(p) - span, log_lo) if lo > 0 else math.log(p) - span
@@ -83,6 +96,7 @@ def summarise(name: str, values: np.ndarray, chi2: np.ndarray, ok: np.ndarray, p
             [p * math.exp(-1.959964 * sd_log), p * math.exp(1.959964 * sd_log)])  # fmt: skip
     lo, hi = interval(values, delta, p)
     i_min = int(np.nanargmin(chi2)) if np.isfinite(chi2).any() else None
+    explored = values[np.isfinite(chi2)]
     return {
         "parameter": name,
         "values": [float(v) for v in values],
@@ -91,7 +105,11 @@ def summarise(name: str, values: np.ndarray, chi2: np.ndarray, ok: np.ndarray, p
         "profile_minimum": None if i_min is None else float(values[i_min]),
         "fit_delta_chi2": float(chi2_fit - best),
         "interval_95": [lo, hi],
-        "explored": [float(values.min()), float(values.max())],
+        "explored": (
+            [float(explored.min()), float(explored.max())] if explored.size else [None, None]
+        ),
+        # Grid values whose run failed at the start (not fitted: no chi2).
+        "infeasible": [float(v) for v, c in zip(values, chi2, strict=True) if not np.isfinite(c)],
         "gauss_newton_95": wald,
         "bounded": lo is not None and hi is not None,
     }

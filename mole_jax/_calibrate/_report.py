@@ -1,10 +1,11 @@
 """``fit.html``: the fit as a reader wants it, beside ``fit.json``.
 
 One self-contained page (the figures are the PNGs written beside it): the verdict and
-the cost, the parameters with their standard errors and intervals, what the data cannot
-determine (in words), the correlation matrix, outliers and samples on plan jumps, multi-start
-optima, posterior summaries if sampled, and the figures (fit against data per reference,
-residuals with outliers circled, profiles, convergence history).
+the cost, the analyses that failed (if any), the parameters with their standard errors
+and intervals, what the data cannot determine (in words), the correlation matrix,
+outliers and samples on plan jumps, multi-start optima, posterior summaries if sampled,
+and the figures (fit against data per reference, residuals with outliers circled,
+profiles, convergence history).
 """
 
 import html
@@ -114,6 +115,19 @@ def _multistart(doc: dict) -> str:
     )
 
 
+def _failures(doc: dict) -> str:
+    errors = doc.get("analysis_errors") or {}
+    if not errors:
+        return ""
+    items = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(str(v))}</li>"
+                    for k, v in errors.items())  # fmt: skip
+    return (
+        '<h2 class="failed">Analyses that failed</h2><p>The fit and every other result are '
+        "written; these are left out (<code>analysis_errors</code> in fit.json):</p>"
+        f"<ul>{items}</ul>"
+    )
+
+
 def write_report(doc: dict, figures: list[str]) -> str:
     """The HTML page of a ``fit.json`` document ``doc`` (with ``fitted_values``, see
     `report_document`) and the figure files beside it."""
@@ -134,6 +148,7 @@ table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.92em; }}
 th, td {{ border: 1px solid #ccc; padding: 3px 8px; text-align: right; }}
 th {{ background: #f2f2f2; }} td:first-child {{ text-align: left; }}
 .verdict {{ font-size: 1.2em; font-weight: bold; color: {"#176" if doc["converged"] else "#a22"}; }}
+.failed {{ color: #a22; }}
 img {{ max-width: 100%; }} figure {{ margin: 1em 0; }} code {{ font-size: 0.95em; }}
 </style></head><body>
 <h1>Calibration: {html.escape(str(doc.get("study", "")))}</h1>
@@ -144,6 +159,7 @@ loss {_fmt(doc["loss_initial"])} &rarr; {_fmt(doc["loss_final"])} in {doc["steps
 ({doc["evaluations"]} evaluations), {doc["wall_time_s"]:.1f} s wall. Gauss-Newton decrement
 {_fmt(doc["gauss_newton_decrement"], 3)} (below 0.1 %: no Gauss-Newton step would still
 lower the loss). Units: {html.escape(doc["units"])}.</p>
+{_failures(doc)}
 <h2>Parameters</h2>
 {_parameters(doc)}
 <h2>What the data determine, and what they cannot</h2>

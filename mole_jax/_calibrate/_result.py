@@ -37,6 +37,14 @@ class CalibrationResult:
     - `profiles`: profile likelihoods (`_profile`), one per profiled parameter.
     - `sensor`: fitted time offsets (s) and channel biases (channel units) with their
       standard errors, by reference (`Reference.offset`, `Reference.bias`).
+    - `analysis_errors`: the secondary analyses that failed (``"statistics"``,
+      ``"outliers"``, ``"multistart"``, ``"profile of <name>"``, ``"sensor"``; the
+      command adds ``"plots"``, ``"posterior"``, ``"report"``), each with its reason;
+      empty when all succeeded. A failed analysis's result is left out (its field keeps
+      its empty value), and the fit and the others are kept.
+    - `phase_wall_s`: seconds spent in ``"fit"`` (checks, compiling, the optimiser),
+      ``"statistics"`` (with the outliers) and ``"profiles"``; they add up to
+      `wall_time_s` but for the assembly of the result.
     """
 
     parameters: dict
@@ -66,36 +74,60 @@ class CalibrationResult:
     multistart: dict | None = None
     profiles: list = dataclasses.field(default_factory=list)
     sensor: dict = dataclasses.field(default_factory=dict)
+    analysis_errors: dict = dataclasses.field(default_factory=dict)
+    phase_wall_s: dict = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
-        """The ``fit.json`` content (JSON-ready: non-finite correlations are None)."""
+        """The ``fit.json`` content (JSON-ready: every non-finite number is None)."""
         corr = [[_finite_or_none(v) for v in row] for row in self.correlation]
-        return {
-            "parameters": self.parameters,
-            "std_error": self.std_error,
-            "relative_std_error": self.relative_std_error,
-            "correlation": {"parameters": self.names, "matrix": corr},
-            "loss_initial": self.loss_initial,
-            "loss_final": self.loss_final,
-            "converged": self.converged,
-            "stop_reason": self.stop_reason,
-            "gauss_newton_decrement": self.gauss_newton_decrement,
-            "steps": self.steps,
-            "evaluations": self.evaluations,
-            "warnings": self.warnings,
-            "rms_before": self.rms_before,
-            "rms_after": self.rms_after,
-            "loss_history": self.loss_history,
-            "identifiability": self.identifiability,
-            "settings": self.settings,
-            "wall_time_s": self.wall_time_s,
-            "outliers": self.outliers,
-            "jump_samples": self.jump_samples,
-            "multistart": self.multistart,
-            "profiles": self.profiles,
-            "sensor": self.sensor,
-            "units": "SI (m, kg, s, N, rad); rms in channel units",
-        }
+        return _json_ready(
+            {
+                "parameters": self.parameters,
+                "std_error": self.std_error,
+                "relative_std_error": self.relative_std_error,
+                "correlation": {"parameters": self.names, "matrix": corr},
+                "loss_initial": self.loss_initial,
+                "loss_final": self.loss_final,
+                "converged": self.converged,
+                "stop_reason": self.stop_reason,
+                "gauss_newton_decrement": self.gauss_newton_decrement,
+                "steps": self.steps,
+                "evaluations": self.evaluations,
+                "warnings": self.warnings,
+                "rms_before": self.rms_before,
+                "rms_after": self.rms_after,
+                "loss_history": self.loss_history,
+                "identifiability": self.identifiability,
+                "settings": self.settings,
+                "wall_time_s": self.wall_time_s,
+                "outliers": self.outliers,
+                "jump_samples": self.jump_samples,
+                "multistart": self.multistart,
+                "profiles": self.profiles,
+                "sensor": self.sensor,
+                "analysis_errors": self.analysis_errors,
+                "phase_wall_s": self.phase_wall_s,
+                "units": "SI (m, kg, s, N, rad); rms in channel units",
+            }
+        )
+
+
+def _json_ready(obj):
+    """``obj`` with non-finite floats as None and NumPy scalars as Python's: a failed
+    analysis (a NaN decrement, a NaN RMS) must not keep ``fit.json`` from being written."""
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_ready(obj.tolist())
+    if isinstance(obj, bool | np.bool_):
+        return bool(obj)
+    if isinstance(obj, int | np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        return _finite_or_none(obj)
+    return obj
 
 
 def _finite_or_none(v):

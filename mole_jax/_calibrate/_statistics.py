@@ -12,6 +12,11 @@ largest eigenvalue are undetermined: parameters they involve get a ``None`` stan
 error. Warnings name combinations (eigenvectors of the covariance) whose relative
 standard error exceeds 1, pairs with ``|correlation| > 0.95``, parameters with relative
 standard error > 1, and parameters at a bound.
+
+A non-finite residual or Jacobian (a failed solve) has no statistics: `statistics`
+raises `NonFiniteError` naming the rows' references and channels before any of it
+reaches LAPACK (whose SVD does not converge on NaN), and `calibrate` reports the
+statistics as a failed analysis.
 """
 
 import math
@@ -19,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .._simulate import SimulationError
 from ._parameters import Component
 from ._references import CHANNELS, PreparedReference
 
@@ -26,6 +32,21 @@ from ._references import CHANNELS, PreparedReference
 CORRELATION_WARN = 0.95
 RELATIVE_ERROR_WARN = 1.0
 _EIG_RCOND = 1e-12
+
+
+class NonFiniteError(SimulationError):
+    """The residuals or the Jacobian at a point are not finite (a failed solve)."""
+
+
+def _check_finite(jac, res, group, refs) -> None:
+    bad = ~(np.isfinite(res) & np.all(np.isfinite(jac), axis=1))
+    if not bad.any():
+        return
+    where = sorted({f"{refs[g // 6].name}.{CHANNELS[g % 6]}" for g in group[bad]})
+    raise NonFiniteError(
+        f"{int(bad.sum())} residual row(s) of {bad.size} have a non-finite residual or "
+        f"Jacobian (in {', '.join(where)}): the solve failed there; no covariance"
+    )
 
 
 class Statistics(NamedTuple):
@@ -78,6 +99,7 @@ def statistics(jac, res, refs, counts, loss: str, delta: float, p, names,
     signed = np.zeros(n_p, bool) if signed is None else np.asarray(signed, bool)
     a, group, used = _weights(refs, counts)
     jac, res, a, group = jac[used], res[used], a[used], group[used]
+    _check_finite(jac, res, group, refs)
     delta = np.asarray(delta)[used] if np.ndim(delta) else delta
     omega = _irls_weights(res, loss, delta)
     sigma2 = _residual_variance(res, omega, group, n_p)
@@ -203,5 +225,7 @@ def rms(refs: list[PreparedReference], preds) -> dict:
             j = CHANNELS.index(c)
             used = r.mask[:, j] > 0
             diff = pred[used, j] - r.obs[used, j]
-            out[r.name][c] = float(np.sqrt(np.mean(diff**2))) if used.any() else None
+            value = float(np.sqrt(np.mean(diff**2))) if used.any() else math.nan
+            # None where unused, or where the run failed (a NaN prediction).
+            out[r.name][c] = value if math.isfinite(value) else None
     return out

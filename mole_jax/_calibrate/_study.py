@@ -22,13 +22,13 @@ from ._references import Reference
 
 _FIT_KEYS = ("parameters", "optimizer", "steps", "learning_rate", "schedule", "loss",
              "robust_scale", "robust", "outlier_threshold", "transform", "frozen", "bounds",
-             "starts", "start_spread", "seed", "profile", "profile_points", "ftol", "gtol",
-             "patience", "checkpoints")  # fmt: skip
+             "starts", "start_spread", "seed", "profile", "profile_points", "profile_range",
+             "ftol", "gtol", "patience", "checkpoints")  # fmt: skip
 _REF_KEYS = ("config", "data", "weight", "name", "channels", "scale", "missing", "offset",
              "bias")  # fmt: skip
 _INTEGERS = ("steps", "patience", "checkpoints", "starts", "seed", "profile_points")
 _NUMBERS = ("learning_rate", "robust_scale", "ftol", "gtol", "outlier_threshold",
-            "start_spread")  # fmt: skip
+            "start_spread", "profile_range")  # fmt: skip
 _STRINGS = ("optimizer", "schedule", "loss")
 
 

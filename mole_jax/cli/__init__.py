@@ -3,7 +3,8 @@
 Every command that writes takes the shared output options (``--out``, ``--force``,
 ``--quiet``; see `_output`), checks its output folder before any work and writes it
 atomically. Bad input exits 2 with one line ``mole-jax CMD: error: ...``; a solver failure
-exits 3; Ctrl-C exits 130 having written nothing. The console script is `entry`, which
+exits 3; a calibration whose fit was written but one of whose analyses failed exits 4
+(partial); Ctrl-C exits 130 having written nothing. The console script is `entry`, which
 exits as soon as `main` returns, without the interpreter's teardown.
 """
 

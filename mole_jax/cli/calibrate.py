@@ -4,7 +4,10 @@ reference trajectories."""
 import argparse
 import json
 import pathlib
+import sys
+import time
 
+from .._progress import AbstractProgressMeter
 from ._output import add_output_arguments, resolve_output
 
 _HELP = """\
@@ -32,6 +35,7 @@ STUDY.toml:
   seed = 0                            # of the random starting points
   profile = "poor"                    # profile likelihoods: "poor" | "all" | "none" | [keys]
   profile_points = 9                  # grid values per profile
+  profile_range = 30.0                # profile grids stay within this factor of the fit
   ftol = 1e-8                         # relative loss change (patience steps in a row)
   gtol = 1e-6                         # max |dL/du| < gtol * L
   patience = 5
@@ -66,7 +70,19 @@ fit.html (the report to read), fit_<reference>.png (fit against reference per ch
 before and after, residuals with outliers circled), profiles.png and loss_history.png;
 with --posterior also posterior.nc (ArviZ InferenceData: NUTS draws, R-hat, ESS,
 divergences) and posterior_corner.png, and the posterior's summary in fit.json.
+
+Once the fit exists it is always written. An analysis of it that fails (statistics,
+outliers, multi-start bookkeeping, a profile, the sensor report, the plots, the
+posterior, the report) is left out: fit.json's analysis_errors names it with the reason,
+a "warning: ..." line on stderr says so, and everything else is written.
+
+Exit status: 0 all written; 2 bad input (nothing written); 3 the run fails at the
+starting values (nothing written); 4 partial: the fit and the other results are written
+but an analysis failed (fit.json: analysis_errors).
 """
+
+#: The exit status of a run that wrote the fit but not every analysis of it.
+PARTIAL = 4
 
 
 def add_parser(sub) -> None:
@@ -93,36 +109,63 @@ def run(args) -> int:
     from .._calibrate._report import report_document, write_report
     from .._errors import ConfigError
 
+    started = time.perf_counter()
     output = resolve_output(args, "calibrate")
     study = load_study(args.study)
     if args.posterior:
         from .._calibrate._posterior import require_packages
 
         require_packages()  # before any work
-    meter = False if args.quiet else output.meter
+    timed = _TimedMeter(output.meter)
+    meter = False if args.quiet else timed
     try:  # calibrate validates everything (data files, keys, bounds) before compiling
         result = calibrate(study.references, progress=meter, **study.options)
     except ConfigError as e:
         raise type(e)(f"{args.study}: {e}") from None
-    posterior = _posterior(study, result, meter) if args.posterior else None
-    with output.stage() as stage:
+    # From here on the fit is written whatever fails: each step after it is isolated.
+    errors = dict(result.analysis_errors)
+    posterior = None
+    if args.posterior:
+        posterior = _isolated(errors, "posterior", lambda: _posterior(study, result, meter))
+    with output.stage(announce=False) as stage:
         doc = result.to_json()
         doc["study"] = str(args.study)
         doc["mole_jax_version"] = __version__
-        files = plot_fit(result, stage)
+        with timed.phase("plots"):
+            files = _isolated(errors, "plots", lambda: plot_fit(result, stage))
+        if files is None:  # those written before the failure
+            files = sorted(p.name for p in stage.glob("*.png"))
         if posterior is not None:
-            doc["posterior"] = posterior.summary()
-            posterior.write(stage / "posterior.nc")
-            posterior.corner_plot(stage / "posterior_corner.png", covariance=_covariance(result))
-            files += ["posterior.nc", "posterior_corner.png"]
-        (stage / "fit.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
-        page = write_report(report_document(doc, result), [f for f in files if f.endswith(".png")])
-        (stage / "fit.html").write_text(page)
+            with timed.phase("posterior.nc and posterior_corner.png"):
+                summary = _isolated(errors, "posterior",
+                                    lambda: _write_posterior(posterior, stage))  # fmt: skip
+                if summary is not None:
+                    doc["posterior"] = summary
+                    files.append("posterior.nc")
+                corner = _isolated(errors, "posterior plot", lambda: posterior.corner_plot(
+                    stage / "posterior_corner.png", covariance=_covariance(result)))  # fmt: skip
+                if corner is not None:
+                    files.append("posterior_corner.png")
+        with timed.phase(f"report and fit.json, into {output.path}"):
+            doc["analysis_errors"] = errors
+            pngs = [f for f in files if f.endswith(".png")]
+            page = _isolated(errors, "report",
+                             lambda: write_report(report_document(doc, result), pngs))  # fmt: skip
+            doc["analysis_errors"] = errors  # with the report's, if it failed
+            (stage / "fit.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+            if page is not None:
+                (stage / "fit.html").write_text(page)
+    total = time.perf_counter() - started
+    timed.message(f"{total:.1f} s in all: {timed.spent:.1f} s in the {timed.phases} phases "
+                  f"above, {max(total - timed.spent, 0.0):.1f} s outside them (loading the "
+                  "study, preparing the references, the summary)")  # fmt: skip
 
-    print(f"wrote {output.path}/ (fit.json, fit.html, {', '.join(files)})")
+    written = ["fit.json", *(["fit.html"] if page is not None else []), *files]
+    print(f"wrote {output.path}/ ({', '.join(written)})")
     width = max(len(n) for n in result.names)
     for name, value, err in zip(result.names, result.values, result.errors, strict=True):
-        e = "undetermined" if err is None else f"+- {err:.3g} ({err / abs(value):.2%})"
+        rel = f" ({err / abs(value):.2%})" if value else ""
+        e = "undetermined" if err is None else f"+- {err:.3g}{rel}"
         print(f"  {name:<{width}} = {value:.6g} {e}")
     status = "converged" if result.converged else "NOT converged"
     print(
@@ -156,7 +199,53 @@ def run(args) -> int:
                   f"bulk ESS {ess}")  # fmt: skip
         for w in s["warnings"]:
             print(f"  posterior warning: {w}")
-    return 0
+    for name, reason in errors.items():
+        print(f"warning: {name} failed: {reason}; the rest is written (fit.json: "
+              f"analysis_errors; exit status {PARTIAL})", file=sys.stderr)  # fmt: skip
+    return PARTIAL if errors else 0
+
+
+class _TimedMeter(AbstractProgressMeter):
+    """``meter``, adding up the time of the tasks it reports (``spent``, over
+    ``phases``): the closing line says how much of the command they account for."""
+
+    def __init__(self, meter: AbstractProgressMeter):
+        self.meter, self.spent, self.phases, self._start = meter, 0.0, 0, None
+
+    def init(self, label, total=None, unit=""):
+        self._start = time.perf_counter()
+        self.meter.init(label, total, unit)
+
+    def step(self, done, info=""):
+        self.meter.step(done, info)
+
+    def close(self, info=""):
+        if self._start is not None:
+            self.spent += time.perf_counter() - self._start
+            self.phases += 1
+            self._start = None
+        self.meter.close(info)
+
+    def message(self, text):
+        self.meter.message(text)
+
+
+def _isolated(errors: dict, name: str, fn):
+    """``fn()``, or None with ``errors[name]`` set to the reason if it raises."""
+    from .._calibrate._calibrate import failure_reason
+
+    try:
+        return fn()
+    except Exception as e:  # noqa: BLE001 (any failure after the fit is reported, not fatal)
+        errors[name] = failure_reason(e)
+        return None
+
+
+def _write_posterior(posterior, stage: pathlib.Path) -> dict:
+    """``posterior.nc`` in ``stage``; returns the summary for ``fit.json``."""
+    summary = posterior.summary()
+    posterior.write(stage / "posterior.nc")
+    return summary
 
 
 _PROBLEM_OPTIONS = ("loss", "robust_scale", "transform", "bounds", "frozen", "checkpoints")
