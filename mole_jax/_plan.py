@@ -199,10 +199,12 @@ class Plan(eqx.Module):
             x0, y0, th0, self.curvatures, self.lengths, x, y
         )
         px, py, pth = jax.vmap(_advance)(x0, y0, th0, self.curvatures, sigma)
-        dist2 = (px - x) ** 2 + (py - y) ** 2
-        best = jnp.argmin(dist2)
+        # hypot, not sqrt of the sum of squares: its derivative is finite on the path
+        # itself (distance 0, as at the start of every run).
+        dist = jnp.hypot(px - x, py - y)
+        best = jnp.argmin(dist)
         s_star = self.breakpoints[best] + sigma[best]
-        return s_star, jnp.sqrt(dist2[best]), pth[best]
+        return s_star, dist[best], pth[best]
 
 
 class PreparedPlan(eqx.Module):
@@ -231,7 +233,15 @@ class PreparedPlan(eqx.Module):
         else:
             index = jnp.clip(jnp.sum(t > self.starts) - 1, 0, n - 1)
             moving = (t >= 0) & (t <= self.duration)
-        local = jnp.clip(self.speed * (t - self.starts[index]), 0.0, self.lengths[index])
+        # Clipped to the segment by selects, not jnp.clip: at a tie (a stage time on the
+        # plan's start or end, as the default save times' last one is) jnp.clip passes
+        # half the derivative. A segment's start belongs to the time after it; its end to
+        # the time before it with closed="right", to the rest after it with "left".
+        length = self.lengths[index]
+        local = self.speed * (t - self.starts[index])
+        local = jnp.where(local >= 0, local, 0.0)
+        inside = local <= length if closed == "right" else local < length
+        local = jnp.where(inside, local, length)
         kappa = self.curvatures[index]
         x, y, th = _advance(self.x0[index], self.y0[index], self.th0[index], kappa, local)
         v = jnp.where(moving, self.speed, 0.0)

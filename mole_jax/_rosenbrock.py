@@ -290,11 +290,23 @@ class RodasInterpolation(diffrax.AbstractLocalInterpolation):
         del left
         if t1 is not None:
             return self.evaluate(t1) - self.evaluate(t0)
-        s = (t0 - self.t0) / (self.t1 - self.t0)
+        s = _unit_time(self.t0, t0, self.t1)
         inner = self.q[-1]
         for row in range(self.q.shape[0] - 2, -1, -1):
             inner = self.q[row] + s * inner
         return (1 - s) * self.y0 + s * (self.y1 + (1 - s) * inner)
+
+
+def _unit_time(t0, t, t1):
+    """``(t - t0)/(t1 - t0)``, 0 on an empty step ``t0 == t1`` with no NaN in its gradient.
+
+    Under ``vmap`` a member whose run has ended still goes through the loop body, with an
+    empty step at its ``t1``; the forward value is discarded, but reverse mode multiplies
+    the discarded branch's zero cotangent by the derivative of ``0/0``, a NaN that then
+    poisons the whole batch's gradient. The denominator is made safe first.
+    """
+    empty = t1 == t0
+    return jnp.where(empty, 0.0, t - t0) / jnp.where(empty, 1.0, t1 - t0)
 
 
 class AbstractLinearSolve(eqx.Module):
@@ -517,8 +529,16 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
         tab = self.tableau
-        h = t1 - t0
         n = y0.shape[0]
+        # An empty step (t1 == t0: a finished member of a vmapped batch, see `_unit_time`)
+        # is taken with a tiny positive h instead: its stages then sit next to y0, where
+        # everything is finite, so the discarded result's gradient is 0, not NaN. Its
+        # result is y0 (and a zero error), as the empty step's is.
+        empty = t1 == t0
+        t0 = jnp.asarray(t0, y0.dtype)
+        tiny = jnp.sqrt(jnp.finfo(y0.dtype).eps) * jnp.maximum(jnp.abs(t0), 1.0)
+        h = jnp.where(empty, tiny, t1 - t0)
+        t1 = jnp.where(empty, t0 + tiny, t1)
 
         def f(t, y):
             return terms.vf(t, y, args)
@@ -527,7 +547,6 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         # t-tangent left unbatched, so what depends on t alone, the plan, is not
         # differentiated k times) and once along t for df/dt.
         k = self.linear_solve.columns(n)
-        t0 = jnp.asarray(t0, y0.dtype)
         f0, f_lin = jax.linearize(f, t0, y0)
         zero_t = jnp.zeros((), y0.dtype)
         dfdy = jax.vmap(lambda v: f_lin(zero_t, v), out_axes=1)(jnp.eye(k, n, dtype=y0.dtype))
@@ -577,6 +596,8 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
                         row = row + float(coeff) * us[i]
                 rows.append(row)
             dense_info = dict(y0=y0, y1=y1, q=jnp.stack(rows))
+        y1 = jnp.where(empty, y0, y1)
+        y_error = jnp.where(empty, 0.0, y_error)
         return y1, y_error, dense_info, None, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):

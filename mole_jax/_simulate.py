@@ -144,6 +144,16 @@ class SolverConfig:
         default_factory=diffrax.RecursiveCheckpointAdjoint
     )
 
+    def __post_init__(self):
+        if isinstance(self.adjoint, diffrax.BacksolveAdjoint):
+            raise ValueError(
+                "SolverConfig: diffrax.BacksolveAdjoint is not supported: it rebuilds the "
+                "state by integrating backward, which is unstable on the stiff PD system "
+                "(an eigenvalue near -6e4 1/s); use diffrax.RecursiveCheckpointAdjoint "
+                "(reverse mode, the default) or diffrax.ForwardMode (jax.jacfwd, cheaper for "
+                "a few parameters)"
+            )
+
 
 def _solve(
     model: Model,
@@ -175,8 +185,11 @@ def _solve(
         t_last = jax.lax.stop_gradient(jnp.min(jnp.where(at_end, jnp.minimum(jumps, t1), t1)))
 
     def vector_field(t, z, args):
-        # A stage time t0 + c h with c = 1 can round one ulp past t1.
-        dz = prepared.vector_field(jnp.minimum(t, t_last), z, args)
+        # A stage time t0 + c h with c = 1 can round one ulp past t1: its value is clamped,
+        # but its derivative is t's own. (jnp.minimum would pass half of it at a tie
+        # t == t_last, and none past it: the last step's dependence on the run's end,
+        # hence every gradient through save times that move with a parameter, was wrong.)
+        dz = prepared.vector_field(t - jax.lax.stop_gradient(jnp.maximum(t - t_last, 0)), z, args)
         # A run with invalid input is not integrated: with dz = 0 it takes a few steps,
         # not its (maybe NaN or unbounded) dynamics' step budget; its code says why.
         return jnp.where(invalid == 0, dz, jnp.zeros_like(dz))

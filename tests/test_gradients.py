@@ -26,14 +26,16 @@ SOLVER = mj.SolverConfig(rtol=1e-8, atol=1e-10, max_steps=20_000)
 
 @pytest.fixture(scope="module")
 def base():
-    cfg = mj.load_run(RAW)
-    # End inside the tangent hold: at the plan's very end the planned rate drops to 0, so
-    # outputs at t = duration jump with any parameter that moves the end (the speed).
-    return cfg.model, jnp.asarray(np.linspace(0.0, 0.95 * cfg.duration, 61))
+    # No save times: `_scalar` saves up to the plan's end, as the default save times do,
+    # so every parameter that moves the end (the speed, the segments' lengths) moves them.
+    return mj.load_run(RAW).model, None
 
 
 def _scalar(model, ts):
-    """A scalar mixing positions, inclination, work and the borehole ratio."""
+    """A scalar mixing positions, inclination, work and the borehole ratio; ``ts=None``
+    saves at 61 times up to the plan's end (which moves with the plan's parameters)."""
+    if ts is None:
+        ts = jnp.linspace(0.0, model.driver.plan.duration, 61)
     sol = mj.solve(model, ts, SOLVER)
     out = mj.outputs(model, sol)
     return (
