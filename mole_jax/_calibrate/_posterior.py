@@ -37,9 +37,10 @@ variances capped at 1 in ``u``), so NUTS works on a near-standard-normal ``z`` f
 first step. Each chain starts at ``z ~ N(0, I)`` (a draw of that approximation; a start
 whose run fails falls back to ``p_start``), then runs Stan's windowed warmup (dual
 averaging of the step size to `target_accept`, a diagonal metric in ``z`` from the slow
-windows) and `draws` NUTS draws. The chains run in one compiled computation, in chunks of `CHUNK`
-steps of one compiled function (parameters and data as arrays: new values, starts, seeds,
-noise or step counts do not recompile). The solve's reverse-mode gradient is the loss's
+windows) and `draws` NUTS draws. The chains run vmapped, as one batch (every chain's
+gradient of a step in one batched solve), in chunks of `CHUNK` steps of one compiled
+function (parameters and data as arrays: new values, starts, seeds, noise or step counts
+do not recompile). The solve's reverse-mode gradient is the loss's
 (``diffrax.RecursiveCheckpointAdjoint``). A failed run (ok flag false, non-finite value
 or gradient) has log density ``-inf`` and gradient 0: NUTS rejects it (as a divergence).
 
@@ -304,10 +305,8 @@ class _Carry(eqx.Module):
     key: jax.Array  # (chains,) keys
 
 
-# The chains run one after the other (lax.map), not vmapped: reverse-mode gradients of a
-# vmapped solve come out NaN for some members (mole_jax 0.1.0, Rodas4P2; ~half of 40
-# points of the push study), and on a CPU a batch of chains would also wait, every step,
-# for the deepest tree among them.
+# The chains run as one vmapped batch: each NUTS step's log-density gradients of every
+# chain are one batched solve (a batch's gradients are finite: docs/gradients.md).
 
 
 @eqx.filter_jit
@@ -316,7 +315,7 @@ def _init(z0, step_size, keys, target: _Target):
     ``z = 0`` (``p_start``). The last row of ``z0`` is that fallback."""
     nuts = _blackjax().mcmc.nuts
     logdensity = _guarded(target)
-    states = jax.lax.map(lambda z: nuts.init(z, logdensity), z0)
+    states = jax.vmap(lambda z: nuts.init(z, logdensity))(z0)
     good = jnp.isfinite(states.logdensity[:-1])
     state = jax.tree.map(lambda s: jnp.where(_expand(good, s[:-1]), s[:-1], s[-1]), states)
     n_chains, n = z0.shape[0] - 1, z0.shape[1]
@@ -370,8 +369,8 @@ def _chunk(carry: _Carry, schedule, target: _Target, target_accept, max_depth: i
     def chain(args):
         return jax.lax.scan(step, args, schedule)
 
-    out, records = jax.lax.map(
-        chain, (carry.state, carry.adapt, carry.step_size, carry.metric, carry.key)
+    out, records = jax.vmap(chain)(
+        (carry.state, carry.adapt, carry.step_size, carry.metric, carry.key)
     )
     return _Carry(*out), records
 
