@@ -355,3 +355,58 @@ def test_sensor_options_are_checked():
                                ["damping.cx"], bounds={"r.offset": [-0.1, 0.2]})  # fmt: skip
     (offset,) = [c for c in problem.free if c.kind == "offset"]
     assert (offset.lo, offset.hi, problem.objective.kinds[1]) == (-0.1, 0.2, "logistic")
+
+
+def _rosenbrock_scalar(n):
+    """The n-dimensional Rosenbrock function (minimum 0 at all ones), plus 1 so that the
+    relative convergence rule has a nonzero loss to compare with."""
+
+    def evaluate(u):
+        u = np.asarray(u, float)
+        value = 1.0 + np.sum(100 * (u[1:] - u[:-1] ** 2) ** 2 + (1 - u[:-1]) ** 2)
+        grad = np.zeros_like(u)
+        grad[:-1] = -400 * u[:-1] * (u[1:] - u[:-1] ** 2) - 2 * (1 - u[:-1])
+        grad[1:] += 200 * (u[1:] - u[:-1] ** 2)
+        return float(value), grad, True
+
+    return evaluate
+
+
+@pytest.mark.parametrize("n", [2, 6])
+def test_lbfgs_wolfe_search_converges_on_rosenbrock(n):
+    """L-BFGS with the strong-Wolfe line search reaches the minimum of Rosenbrock's
+    function from the classic start, and says it converged; every accepted step keeps the
+    curvature pair positive (the search's curvature condition)."""
+    from mole_jax._calibrate._convergence import Convergence
+    from mole_jax._calibrate._optimisers import LBFGS, Point, optimise
+    from mole_jax._progress import QuietProgressMeter
+
+    evaluate = _rosenbrock_scalar(n)
+    u0 = np.tile([-1.2, 1.0], n)[:n]
+    value, grad, _ = evaluate(u0)
+    rule = Convergence(ftol=1e-14, gtol=1e-10)
+    fit = optimise(LBFGS(evaluate, rule), Point(u0, value, grad), 500, rule, QuietProgressMeter())
+    assert fit.converged, fit.reason
+    np.testing.assert_allclose(fit.point.u, np.ones(n), atol=1e-5)
+    assert fit.point.value == pytest.approx(1.0, abs=1e-10)
+    assert fit.steps < 100, fit.steps
+
+
+def test_wolfe_search_satisfies_both_conditions_and_survives_failed_runs():
+    """On a quadratic with failing runs beyond a wall, the search comes back inside the
+    wall and returns a point meeting the strong Wolfe conditions."""
+    from mole_jax._calibrate._optimisers import WOLFE_C1, WOLFE_C2, Point, _WolfeSearch
+
+    def evaluate(u):
+        if u[0] > 3.0:  # beyond the wall the run fails
+            return np.nan, np.full(1, np.nan), False
+        return float((u[0] - 2.0) ** 2 + 1.0), np.array([2 * (u[0] - 2.0)]), True
+
+    start = Point(np.zeros(1), *evaluate(np.zeros(1))[:2])
+    d = start.grad / np.linalg.norm(start.grad)  # g.d > 0: the step u - eta d goes to +u
+    dphi0 = -float(start.grad @ d)
+    found = _WolfeSearch(evaluate, start, d, dphi0).run(8.0)
+    eta = float((start.u - found.u)[0] / d[0])
+    assert found.value <= start.value + WOLFE_C1 * eta * dphi0
+    assert abs(float(found.grad @ d)) <= WOLFE_C2 * abs(dphi0)
+    assert found.u[0] <= 3.0

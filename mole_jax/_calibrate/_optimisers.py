@@ -9,9 +9,13 @@ value-and-gradient (parameters as data), on the host.
   "exponential"``: ``optax.exponential_decay``, halving every quarter of the budget;
   ``"constant"``). A step whose run fails is undone and the learning rate halved.
 - ``"lbfgs"``: the L-BFGS direction of ``optax.scale_by_lbfgs`` (memory 10) with a
-  backtracking Armijo line search on the host, each trial reusing the compiled
-  value-and-gradient (``optax.lbfgs``'s in-graph zoom line search would compile the solve
-  and its gradient a second time).
+  line search for the strong Wolfe conditions on the host (bracketing, then zoom by
+  safeguarded cubic interpolation: Nocedal & Wright, *Numerical Optimization*, Algorithms
+  3.5-3.6), each trial reusing the compiled value-and-gradient, whose gradient the
+  curvature condition reads at no extra cost (``optax.lbfgs``'s in-graph zoom line search
+  would compile the solve and its gradient a second time). The curvature condition keeps
+  every pair L-BFGS stores positive definite (``s.y > 0``); where the search ends on a
+  point that only decreases the loss, the memory is cleared before the next direction.
 """
 
 import dataclasses
@@ -126,6 +130,14 @@ class Adam:
 class LBFGSState(NamedTuple):
     point: Point
     opt_state: optax.OptState
+    #: Clear the L-BFGS memory before the next direction: the last step's pair has
+    #: ``s.y <= 0`` (its line search ended without the curvature condition).
+    reset: bool = False
+
+
+#: Strong Wolfe constants: sufficient decrease and curvature (Nocedal & Wright's for
+#: quasi-Newton methods); at most this many evaluations per line search.
+WOLFE_C1, WOLFE_C2, LINE_SEARCH_EVALS = 1e-4, 0.9, 30
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +155,8 @@ class LBFGS:
         u, value, grad = state.point
         if self.rule.small_gradient(value, grad):
             return state, Outcome.stopped("gradient below gtol", True)
-        d, opt_state = _lbfgs_update(jnp.asarray(grad), state.opt_state, jnp.asarray(u))
+        opt_state = _LBFGS.init(jnp.asarray(u)) if state.reset else state.opt_state
+        d, opt_state = _lbfgs_update(jnp.asarray(grad), opt_state, jnp.asarray(u))
         d, slope = _descent(grad, np.asarray(d))
         # Predicted decrease of a full quasi-Newton step: converged when negligible.
         if self.rule.small_decrease(0.5 * slope, value):
@@ -157,19 +170,103 @@ class LBFGS:
                 " (predicted decrease < 1e-6 of the loss: at its noise floor)" if at_floor else ""
             )
             return state, Outcome.stopped(reason, at_floor)
-        return LBFGSState(found, opt_state), Outcome(True)
+        s_, y_ = found.u - u, found.grad - grad
+        reset = not float(s_ @ y_) > 1e-12 * np.linalg.norm(s_) * np.linalg.norm(y_)
+        return LBFGSState(found, opt_state, reset), Outcome(True)
 
     def _line_search(self, point: Point, d: np.ndarray, slope: float) -> Point | None:
-        """The first of ``u - eta d``, ``eta = first_step / 2^i``, with sufficient
-        decrease ``L <= L_0 - 1e-4 eta g.d`` (None after 30 halvings)."""
-        eta = self.first_step
-        for _ in range(30):
-            trial = point.u - eta * d
-            value, grad, ok = self.evaluate(trial)
-            if ok and value <= point.value - 1e-4 * eta * slope:
-                return Point(trial, value, grad)
-            eta *= 0.5
-        return None
+        """A point ``u - eta d`` satisfying the strong Wolfe conditions along
+        ``phi(eta) = L(u - eta d)``: ``phi(eta) <= phi(0) + c1 eta phi'(0)`` and
+        ``|phi'(eta)| <= c2 |phi'(0)|``, with ``phi'(0) = -g.d < 0``; from ``first_step``,
+        doubling while the loss still falls steeply, then zooming. A trial whose run fails
+        is treated as too long a step. Returns the lowest point with sufficient decrease
+        if the evaluations run out before the curvature condition holds, None if none
+        decreased the loss enough."""
+        search = _WolfeSearch(self.evaluate, point, d, -slope)
+        return search.run(self.first_step)
+
+
+class _WolfeSearch:
+    """One strong-Wolfe line search (Nocedal & Wright, Algorithms 3.5 and 3.6)."""
+
+    def __init__(self, evaluate: Evaluate, point: Point, d: np.ndarray, dphi0: float):
+        self.evaluate, self.point, self.d, self.dphi0 = evaluate, point, d, dphi0
+        self.evals = 0
+        self.best: Point | None = None  # the lowest point with sufficient decrease
+
+    def _at(self, eta: float) -> tuple[float, float, Point | None]:
+        """``phi(eta)``, ``phi'(eta)`` and the point (``inf``, 0, None if the run fails)."""
+        self.evals += 1
+        trial = self.point.u - eta * self.d
+        value, grad, ok = self.evaluate(trial)
+        if not (ok and np.isfinite(value) and np.all(np.isfinite(grad))):
+            return np.inf, 0.0, None
+        p = Point(trial, value, grad)
+        if self._armijo(eta, value) and (self.best is None or value < self.best.value):
+            self.best = p
+        return value, -float(grad @ self.d), p
+
+    def _armijo(self, eta: float, value: float) -> bool:
+        return value <= self.point.value + WOLFE_C1 * eta * self.dphi0
+
+    def _curvature(self, dphi: float) -> bool:
+        return abs(dphi) <= -WOLFE_C2 * self.dphi0
+
+    def run(self, eta: float) -> Point | None:
+        lo = (0.0, self.point.value, self.dphi0)
+        while self.evals < LINE_SEARCH_EVALS:
+            phi, dphi, p = self._at(eta)
+            if p is None:
+                eta = 0.5 * (lo[0] + eta)  # a failed run: too far, come back
+                continue
+            if not self._armijo(eta, phi) or (lo[0] > 0 and phi >= lo[1]):
+                return self._zoom(lo, (eta, phi, dphi))
+            if self._curvature(dphi):
+                return p
+            if dphi >= 0:
+                return self._zoom((eta, phi, dphi), lo)
+            lo, eta = (eta, phi, dphi), 2.0 * eta
+        return self.best
+
+    def _zoom(self, lo, hi) -> Point | None:
+        """Shrink the bracket ``[lo, hi]`` (``lo`` with sufficient decrease and the lower
+        loss) until a trial satisfies both conditions."""
+        while self.evals < LINE_SEARCH_EVALS:
+            eta = _cubic_min(lo, hi)
+            phi, dphi, p = self._at(eta)
+            if p is None or not self._armijo(eta, phi) or phi >= lo[1]:
+                hi = (eta, phi if p is not None else np.inf, dphi)
+                continue
+            if self._curvature(dphi):
+                return p
+            if dphi * (hi[0] - lo[0]) >= 0:
+                hi = lo
+            lo = (eta, phi, dphi)
+        return self.best
+
+
+def _cubic_min(a, b) -> float:
+    """The minimiser of the cubic through ``(eta, phi, phi')`` at ``a`` and ``b``,
+    safeguarded to the middle 80 % of the interval (bisection where the cubic has no
+    minimum there, or ``b``'s values are not finite)."""
+    (x0, f0, g0), (x1, f1, g1) = a, b
+    lo, hi = min(x0, x1), max(x0, x1)
+    mid = 0.5 * (x0 + x1)
+    if not np.isfinite(f1):
+        return mid
+    d1 = g0 + g1 - 3 * (f0 - f1) / (x0 - x1)
+    disc = d1 * d1 - g0 * g1
+    if disc < 0:
+        return mid
+    d2 = np.sign(x1 - x0) * np.sqrt(disc)
+    denom = g1 - g0 + 2 * d2
+    if denom == 0:
+        return mid
+    x = x1 - (x1 - x0) * (g1 + d2 - d1) / denom
+    width = hi - lo
+    if not (np.isfinite(x) and lo + 0.1 * width <= x <= hi - 0.1 * width):
+        return mid
+    return float(x)
 
 
 def _descent(grad: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, float]:
