@@ -17,10 +17,6 @@ def pyplot():
     return plt
 
 
-# Older callers' name for `pyplot`.
-_mpl = pyplot
-
-
 def plot_run(out: dict[str, np.ndarray], path, *, title: str, tracking: bool) -> None:
     """Write a PNG summarising a run. ``out`` maps column names to arrays."""
     plt = pyplot()

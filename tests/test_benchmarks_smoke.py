@@ -2,6 +2,7 @@
 asserted), and the independent scipy implementation agrees with the shared reference."""
 
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -77,10 +78,14 @@ def quick_results(tmp_path_factory):
 @pytest.mark.slow
 def test_quick_mode_writes_valid_json(quick_results):
     r = quick_results
-    assert r["quick"] is True
     for section in ("single", "batch", "gradient", "startup", "float32"):
         assert section in r, section
-    assert r["machine"]["cores"] >= 1
+    # It ran the small settings (a full run searches half decades down to 1e-8 and
+    # batches up to 4096 members), and recorded this machine, not another.
+    search = r["single"]["methods"]["scipy_BDF"]["search"]
+    assert [rtol for rtol, _ in search] == pytest.approx([1e-2, 1e-3, 1e-4, 1e-5])
+    assert [row["batch"] for row in r["batch"]["mole_jax"]] == [2]
+    assert r["machine"]["cores"] == os.cpu_count()
     # Structure only: every timed entry has a positive median (no speed asserted).
     single = r["single"]["methods"]
     assert {"scipy_BDF", "scipy_LSODA", "scipy_Radau", "mole_jax_kvaerno3"} <= set(single)

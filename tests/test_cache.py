@@ -94,11 +94,14 @@ def test_second_process_loads_the_solve_from_the_cache(tmp_path):
     # The default solve calls nothing on the host: JAX would refuse to cache it.
     assert first["callbacks"] == 0
     assert "jit__solve" not in first["hits"]
-    written = _entries(cache)
-    assert any(name.startswith("jit__solve-") for name in written), written
+    solves = {name for name in _entries(cache) if name.startswith("jit__solve-")}
+    assert solves, _entries(cache)
     second = _run(tmp_path, "--simulate", MOLE_JAX_CACHE_DIR=str(cache))
     assert "jit__solve" in second["hits"]
-    assert _entries(cache) == written  # served, not compiled and written again
+    # Served, not compiled and written again under another key. Only the solve's entries
+    # are compared: a tiny eager program that compiled under `MIN_COMPILE_TIME` in the
+    # first process may take longer on a loaded machine and be written by the second.
+    assert {name for name in _entries(cache) if name.startswith("jit__solve-")} == solves
     assert not (tmp_path / "xdg").exists()
 
 

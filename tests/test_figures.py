@@ -3,6 +3,7 @@ reading and under every reading (the claims themselves are tested in test_sweep.
 small sweeps; the full command takes a few minutes)."""
 
 import json
+import pathlib
 
 import pytest
 
@@ -42,10 +43,28 @@ def test_figures_cli_unknown_figure(tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name", ["8", "14-15", "22"])
-def test_figure_registry(name):
-    assert isinstance(FIGURES[name], FigureSpec)
-    assert FIGURES[name].number == name
+# The paper's figures that mole_jax regenerates and the section each illustrates, written
+# from the paper (not from the registry), in the paper's order.
+PAPER_FIGURES = {
+    "8": "3.1", "9": "3.2", "10": "4.1.1", "11": "4.1.2", "12": "4.1.3", "14-15": "4.2",
+    "16-17": "4.3.1", "18": "4.3.2", "19": "4.3.3", "20": "4.4.1", "21": "4.4.2", "22": "4.4.2",
+}  # fmt: skip
+DOCS = pathlib.Path(__file__).resolve().parents[1] / "docs" / "figures"
+
+
+def test_figure_registry():
+    """The registry holds the paper's figures, each under its section and drawing one PNG
+    per figure number it covers; each PNG is the one shipped in docs/figures."""
+    assert list(FIGURES) == list(PAPER_FIGURES)
+    for name, section in PAPER_FIGURES.items():
+        spec = FIGURES[name]
+        assert isinstance(spec, FigureSpec) and spec.number == name
+        assert spec.title.endswith(f"(Section {section})"), spec.title
+        first, _, last = name.partition("-")
+        numbers = range(int(first), int(last or first) + 1)
+        assert sorted(int(png[3:5]) for png in spec.plots) == list(numbers), spec.plots
+        for png in spec.plots:
+            assert (DOCS / png).is_file(), png
 
 
 def test_readings_map(tmp_path):

@@ -206,19 +206,25 @@ def test_a_sweeps_chunk_program_is_kept_once_and_reused(tmp_path):
     assert programs == ["traced", "executable"]
 
 
-def test_an_executable_is_kept_per_cpu_and_devices(tmp_path, monkeypatch):
+def test_an_executable_is_kept_per_cpu_and_devices(tmp_path, monkeypatch, request):
     """An executable is compiled for one CPU and set of devices: a cache shared by
     machines (a cluster's file system) must not hand one machine another's. Here the CPU
     is told apart by `_program._cpu_key`: another CPU finds the export, but not the
     executable, and keeps its own."""
+    import functools
     import uuid
 
     import jax
 
     monkeypatch.setattr(_program, "_export_dir", lambda: tmp_path / "exported")
-    # A constant of its own: a program no earlier run put in JAX's cache, so that every
-    # compile here is fresh (an executable served by that cache would not be kept).
-    c = 1.0 + uuid.uuid4().int % 1000 / 1e4
+    # Every compile here must be fresh: an executable served by JAX's cache is not kept.
+    # JAX writes an entry only for a compile slower than its threshold, which a loaded
+    # machine can reach for this small program; so nothing is written here, and a
+    # constant of its own keeps out what an earlier run may have left in that cache.
+    option = "jax_persistent_cache_min_compile_time_secs"
+    request.addfinalizer(functools.partial(jax.config.update, option, getattr(jax.config, option)))
+    jax.config.update(option, 1e9)
+    c = 1.0 + uuid.uuid4().int % 10**9 / 1e10
     f = jax.jit(lambda x: jnp.cos(x) * c - x)
     specs = [jax.ShapeDtypeStruct((5,), jnp.float64)]
     x = jnp.linspace(0.0, 1.0, 5)

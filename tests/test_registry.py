@@ -7,6 +7,7 @@ defaults are the constructors' own; derived keys resolve the same way in both pa
 
 import dataclasses
 import pathlib
+import re
 import tomllib
 
 import jax
@@ -27,10 +28,56 @@ def test_configuration_md_is_current():
     )
 
 
-def test_configuration_md_lists_every_key():
-    text = _config.configuration_markdown()
-    for key in KEYS:
-        assert f"| `{key.name}` |" in text, key.name
+# The paper's Table 1 rod, written out here (not read from the registry): unit, default.
+TABLE_1 = {
+    "robot.mass": ("kg", 1.0),
+    "robot.length": ("m", 1.0),
+    "robot.diameter": ("m", 0.08),
+    "robot.lateral_arm": ("m", 0.8),
+    "robot.a_over_b": ("1", 0.25),
+}
+
+
+def _documented(text: str) -> dict:
+    """The key tables of the markdown read back: key -> (unit, literal default or None)."""
+    rows = {}
+    for m in re.finditer(r"^\| `([^`]+)` \| ([^|]*) \| ([^|]*) \|", text, re.MULTILINE):
+        assert m[1] not in rows, f"{m[1]} is documented twice"
+        default = m[3].strip()
+        literal = len(default) > 2 and default[0] == default[-1] == "`"
+        value = tomllib.loads(f"v = {default[1:-1]}")["v"] if literal else None
+        rows[m[1]] = (m[2].strip(), value)
+    return rows
+
+
+def _flat(tree: dict, prefix: str = ""):
+    for name, value in tree.items():
+        if isinstance(value, dict):
+            yield from _flat(value, f"{prefix}{name}.")
+        else:
+            yield f"{prefix}{name}", value
+
+
+def test_configuration_md_documents_the_loaders_defaults():
+    """Read back, the tables state Table 1, and every value the loader resolves for a
+    default tracking run, an open-loop run and each soil model is a documented key whose
+    documented default (where it is a literal) is the one the loader used."""
+    rows = _documented(_config.configuration_markdown())
+    for name, fact in TABLE_1.items():
+        assert rows[name] == fact, name
+    layered = {"model": "layered", "interfaces": [1.0], "k1": [1.0, 2.0], "k2": [1.0, 2.0]}
+    runs = [None, {"drive": {}}, {"soil": {"model": "linear"}}, {"soil": layered}]
+    # What the loader reports about a plan, not a key one sets.
+    reported = {"plan.path_length", "plan.warnings"}
+    for raw in runs:
+        given = dict(_flat(raw or {}))
+        for name, value in _flat(load_run(raw).resolved):
+            if name in reported:
+                continue
+            assert name in rows, f"{name} is resolved but not documented"
+            default = rows[name][1]
+            if default is not None and name not in given:
+                assert value == pytest.approx(default), name
 
 
 def test_default_toml_has_every_key_and_loads_as_the_default_run():

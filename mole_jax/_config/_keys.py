@@ -41,7 +41,6 @@ from .._rosenbrock import Rodas4P, Rodas4P2, Ros3
 from .._simulate import SolverConfig
 
 Kind = Literal["number", "integer", "numbers", "choice", "string", "gravity"]
-SoilModel = Literal["constant", "layered", "linear", "table"]
 
 SOIL_MODELS: tuple[str, ...] = ("constant", "layered", "linear", "table")
 #: Solvers selectable by ``solver.method``. Implicit ones suit the stiff PD system.

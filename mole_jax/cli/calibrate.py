@@ -12,8 +12,9 @@ from ._output import add_output_arguments, resolve_output
 
 _HELP = """\
 Fit run-configuration parameters (damping, PD gains, soil stiffness, density, ...) to
-one or more reference trajectories by gradient descent through the solver, and report
-how well the data determine them.
+one or more reference trajectories by optimisation through the solver's derivatives
+(Levenberg-Marquardt by default; Adam or L-BFGS on request), and report how well the
+data determine them.
 
 STUDY.toml:
 
