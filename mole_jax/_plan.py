@@ -233,15 +233,20 @@ class PreparedPlan(eqx.Module):
         else:
             index = jnp.clip(jnp.sum(t > self.starts) - 1, 0, n - 1)
             moving = (t >= 0) & (t <= self.duration)
-        # Clipped to the segment by selects, not jnp.clip: at a tie (a stage time on the
-        # plan's start or end, as the default save times' last one is) jnp.clip passes
-        # half the derivative. A segment's start belongs to the time after it; its end to
-        # the time before it with closed="right", to the rest after it with "left".
+        # Held within the segment without jnp.clip, which passes half the derivative at a
+        # tie (a stage time on the plan's start or end, as the default save times' last
+        # one is). A segment's start belongs to the time after it. With closed="right" (the
+        # solve) a moving point past its segment's end is past it by rounding only (t is
+        # at most the segment's end time): its value is held, but its derivative is the
+        # moving one, that of the step before the end. With "left" the end is at rest.
         length = self.lengths[index]
         local = self.speed * (t - self.starts[index])
         local = jnp.where(local >= 0, local, 0.0)
-        inside = local <= length if closed == "right" else local < length
-        local = jnp.where(inside, local, length)
+        over = jnp.maximum(local - length, 0.0)
+        if closed == "right":
+            local = local - jnp.where(moving, jax.lax.stop_gradient(over), over)
+        else:
+            local = jnp.where(local < length, local, length)
         kappa = self.curvatures[index]
         x, y, th = _advance(self.x0[index], self.y0[index], self.th0[index], kappa, local)
         v = jnp.where(moving, self.speed, 0.0)

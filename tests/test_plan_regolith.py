@@ -127,3 +127,26 @@ def test_robot_geometry():
     assert float(robot.inertia) == pytest.approx((0.2**3 + 0.8**3) / 3)
     with pytest.raises(ValueError, match="robot.mass"):
         mj.Robot(mass=-1.0)
+
+
+def test_plan_position_derivative_at_its_start_and_end_is_one_sided():
+    """d q_d/dt at the plan's end, and within rounding below it, is the moving rate for
+    ``closed="right"`` (what the step before the end sees), and 0 past the end; at t = 0
+    it is the moving rate. A clip passes half of it, or none, at these ties, and a run
+    whose save times end at the plan's end then gets part of the end's effect on its
+    gradient."""
+    import jax
+
+    plan = mj.Plan.dogleg(kickoff_depth=0.4, radius=10.0, angle_deg=5.0, total_depth=1.5,
+                          speed=0.01).prepare()  # fmt: skip
+    end = plan.duration
+    below = jnp.nextafter(end, -jnp.inf)
+    _, moving = plan.state(below, "right")
+    _, first = plan.state(jnp.zeros(()), "right")
+    assert float(jnp.linalg.norm(moving[:2])) == pytest.approx(0.01)
+    cases = [(end, "right", moving), (below, "right", moving),
+             (jnp.zeros(()), "right", first), (end + 1.0, "right", 0.0 * moving),
+             (end + 1.0, "left", 0.0 * moving)]  # fmt: skip
+    for t, closed, expected in cases:
+        dq = jax.jacfwd(lambda t, closed=closed: plan.state(t, closed)[0])(t)
+        np.testing.assert_allclose(dq[:2], expected[:2], rtol=1e-12, atol=1e-15)
