@@ -34,6 +34,7 @@ from ._cache import configure as _configure_cache  # noqa: E402
 
 _configure_cache()
 
+from ._adjoint import InterpolatedAdjoint  # noqa: E402
 from ._calibrate import (  # noqa: E402
     CalibrationProblem,
     CalibrationResult,
@@ -64,6 +65,13 @@ from ._control import (  # noqa: E402
     AbstractDriver,
     OpenLoop,
     PDTracking,
+)
+from ._design import (  # noqa: E402
+    DesignError,
+    DesignResult,
+    DesignStudy,
+    design,
+    load_design,
 )
 from ._dynamics import N_STATE, STATE_NAMES, Damping, Model  # noqa: E402
 from ._outputs import (  # noqa: E402
@@ -149,14 +157,20 @@ __all__ = [
     "ConfigError",
     "ConstantProfile",
     "Damping",
+    "design",
+    "DesignError",
+    "DesignResult",
+    "DesignStudy",
     "DEFAULT_MAX_STEPS",
     "dls_from_radius",
     "DLS_LENGTH",
     "EXTRA_COLUMNS",
     "GRAVITY",
     "gravity_value",
+    "InterpolatedAdjoint",
     "LayeredProfile",
     "LinearProfile",
+    "load_design",
     "load_run",
     "load_study",
     "load_sweep",

@@ -15,8 +15,16 @@ the same structure, or a Dask worker) loads the executable instead of compiling 
   sweep's chunk, the calibration's loss and Jacobian; not the many tiny programs of
   eager array code, whose entries would cost more to write and read than to compile);
   an explicit ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` wins. An entry is about a
-  megabyte and the directory is not pruned: set ``JAX_COMPILATION_CACHE_MAX_SIZE``
-  (bytes; needs the ``filelock`` package) for JAX's least-recently-used eviction.
+  megabyte.
+- **Locked.** Processes share the directory (Dask workers, concurrent commands), and JAX
+  writes an entry in place, unlocked, unless the cache has a size limit: then every read
+  and write holds a file lock (``filelock``, a dependency of mole_jax) and the least
+  recently used entries go beyond the limit. So mole_jax sets the limit to `MAX_SIZE`;
+  ``JAX_COMPILATION_CACHE_MAX_SIZE`` (bytes; -1: no limit, and no lock) wins. JAX's
+  eviction reads each entry's access time from a file of its own, which entries written
+  without a limit lack: `configure` adds them (the entries' modification times). An
+  entry a process without the limit writes meanwhile (an older mole_jax, plain JAX)
+  makes JAX warn that it could not write an entry, until the next import adds its file.
 - **Safety.** The key covers the program, the compile options, the backend and the
   jax/jaxlib versions: a stale entry is never used for a changed program. Deleting the
   directory is always safe.
@@ -50,6 +58,12 @@ import jax
 #: sweep's chunk in several seconds and the batched model builders in 0.1-0.2 s; eager
 #: array operations in ~0.01 s (reading an entry back costs about as much).
 MIN_COMPILE_TIME = 0.1
+#: The size limit of mole_jax's cache directory (JAX's entries), bytes: with a limit, JAX
+#: locks the directory for each read and write (module docstring); thousands of entries.
+MAX_SIZE = 4 * 2**30
+#: JAX's file of an entry's last access (8 bytes: ns since the epoch, little-endian), beside
+#: the entry, as `jax._src.lru_cache` names them.
+_ENTRY, _ATIME = "-cache", "-atime"
 
 _OFF = ("0", "off", "false", "no")
 
@@ -88,4 +102,32 @@ def configure() -> str | None:
     jax.config.update("jax_compilation_cache_dir", str(path))
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME)
+    if "JAX_COMPILATION_CACHE_MAX_SIZE" not in os.environ and _locks(path):
+        jax.config.update("jax_compilation_cache_max_size", MAX_SIZE)
     return str(path)
+
+
+def _locks(path: pathlib.Path) -> bool:
+    """Whether JAX can lock the cache at ``path`` (``filelock`` there, and JAX's entry
+    files as this module knows them); if so, gives every entry its access-time file."""
+    try:
+        import filelock  # noqa: F401  (JAX imports it too, if it is installed)
+        from jax._src import lru_cache
+    except ImportError:
+        return False
+    known = (getattr(lru_cache, "_CACHE_SUFFIX", None), getattr(lru_cache, "_ATIME_SUFFIX", None))
+    # With a limit JAX writes on every read too (the access time): a cache this process
+    # may only read stays without one, or every hit would fail and recompile.
+    if known != (_ENTRY, _ATIME) or not os.access(path, os.W_OK):
+        return False
+    try:
+        with os.scandir(path) as entries:
+            names = {e.name for e in entries}
+        for name in names:
+            if name.endswith(_ENTRY) and name[: -len(_ENTRY)] + _ATIME not in names:
+                entry = path / name
+                stamp = entry.stat().st_mtime_ns.to_bytes(8, "little")
+                (path / (name[: -len(_ENTRY)] + _ATIME)).write_bytes(stamp)
+    except OSError:
+        return False
+    return True

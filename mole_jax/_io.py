@@ -28,7 +28,8 @@ def default_out_dir(command: str) -> pathlib.Path:
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     base = pathlib.Path("mole-out") / f"{command}-{stamp}"
     out, i = base, 1
-    while out.exists():
+    # A lock file beside a name: another run's folder, being written (`mole_jax._lock`).
+    while out.exists() or out.with_name(f"{out.name}.lock").exists():
         out = base.with_name(f"{base.name}-{i}")
         i += 1
     return out

@@ -264,7 +264,7 @@ def plot_sweep(ds, out: str | pathlib.Path) -> list[str]:
 
     _plot_sweep_curves(plt, f, out / "sweep_depth.png", keys, units, values, ok, tracking,
                        colouring, header)  # fmt: skip
-    _plot_sweep_metrics(plt, f, out / "sweep_metrics.png", keys, units, values, tracking,
+    _plot_sweep_metrics(plt, f, out / "sweep_metrics.png", keys, units, values, ok, tracking,
                         header)  # fmt: skip
     return ["sweep_depth.png", "sweep_metrics.png"]
 
@@ -358,7 +358,13 @@ def _add_curves(ax, curves: list[np.ndarray], colours: list, lw: float, alpha: f
     ax.autoscale_view()
 
 
-def _plot_sweep_metrics(plt, f, path, keys, units, values, tracking, header):
+def drawn_metric(f, name: str, ok: np.ndarray) -> np.ndarray:
+    """Metric ``name`` of every member of ``f`` as `plot_sweep` draws it: NaN (not drawn)
+    for failed members (not ``ok``), whatever their store holds."""
+    return np.where(ok, np.asarray(f[name].values, dtype=float), np.nan)
+
+
+def _plot_sweep_metrics(plt, f, path, keys, units, values, ok, tracking, header):
     metrics = _TRACKING_METRICS if tracking else _OPEN_LOOP_METRICS
     fig, ax = plt.subplots(
         len(keys), len(metrics), figsize=(4.2 * len(metrics), 3.6 * len(keys) + 0.6),
@@ -390,7 +396,7 @@ def _plot_sweep_metrics(plt, f, path, keys, units, values, tracking, header):
             colouring = _Colouring(plt, values[o], o, units[o])
         for c, (m, title, name) in enumerate(metrics):
             a = ax[r, c]
-            y = np.asarray(f[m].values, dtype=float)
+            y = drawn_metric(f, m, ok)
             for gi, (g, idx) in enumerate(groups.items()):
                 idx = np.asarray(idx)
                 idx = idx[np.argsort(xv[idx], kind="stable")]

@@ -58,6 +58,15 @@ METRIC_DEFINITIONS = {
 }
 
 
+#: The unit of each metric of `METRIC_DEFINITIONS` ("1": a ratio).
+METRIC_UNITS = {
+    "final_x": "m", "final_y": "m", "final_theta": "rad", "final_theta_deg": "deg",
+    "max_Rc_over_R": "1", "mean_Rc_over_R": "1", "max_F_over_P": "1", "max_FM_over_P": "1",
+    "rms_error": "m", "max_error": "m", "max_P": "N", "max_F": "N", "max_M": "N m",
+    "work": "J", "dissipation": "J", "duration": "s",
+}  # fmt: skip
+
+
 def metrics(o: dict[str, np.ndarray]) -> dict[str, float | None]:
     """Headline figures of one run, from its outputs (SI; None where undefined); each is
     defined in `METRIC_DEFINITIONS`."""

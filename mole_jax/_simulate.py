@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._adjoint import InterpolatedAdjoint, interpolated_solve
 from ._control import PDTracking
 from ._custom_types import Array, Times
 from ._dynamics import Model
@@ -123,7 +124,8 @@ class SolverConfig:
     """Numerical settings of a run. Static except for the tolerances.
 
     ``rtol``/``atol`` are passed as data (a new tolerance does not recompile); the
-    solver, step budget and adjoint are structure.
+    solver, step budget and adjoint are structure. ``adjoint`` is a diffrax adjoint or
+    `mole_jax.InterpolatedAdjoint` (docs/gradients.md, "Which adjoint").
 
     The default solver is `Rodas4P2`, a stiffly accurate, L-stable Rosenbrock method of
     order 4 with the model's block-structured linear solve (`SecondOrderBlocks`): the
@@ -140,7 +142,7 @@ class SolverConfig:
     rtol: float = 1e-6
     atol: float = 1e-9
     max_steps: int = DEFAULT_MAX_STEPS
-    adjoint: diffrax.AbstractAdjoint = dataclasses.field(
+    adjoint: diffrax.AbstractAdjoint | InterpolatedAdjoint = dataclasses.field(
         default_factory=diffrax.RecursiveCheckpointAdjoint
     )
 
@@ -150,8 +152,9 @@ class SolverConfig:
                 "SolverConfig: diffrax.BacksolveAdjoint is not supported: it rebuilds the "
                 "state by integrating backward, which is unstable on the stiff PD system "
                 "(an eigenvalue near -6e4 1/s); use diffrax.RecursiveCheckpointAdjoint "
-                "(reverse mode, the default) or diffrax.ForwardMode (jax.jacfwd, cheaper for "
-                "a few parameters)"
+                "(reverse mode, the default), diffrax.ForwardMode (jax.jacfwd, cheaper for "
+                "a few parameters) or mole_jax.InterpolatedAdjoint (the continuous adjoint, "
+                "solved backward on the forward solve's dense output)"
             )
 
 
@@ -185,14 +188,8 @@ def _solve(
         t_last = jax.lax.stop_gradient(jnp.min(jnp.where(at_end, jnp.minimum(jumps, t1), t1)))
 
     def vector_field(t, z, args):
-        # A stage time t0 + c h with c = 1 can round one ulp past t1: its value is clamped,
-        # but its derivative is t's own. (jnp.minimum would pass half of it at a tie
-        # t == t_last, and none past it: the last step's dependence on the run's end,
-        # hence every gradient through save times that move with a parameter, was wrong.)
-        dz = prepared.vector_field(t - jax.lax.stop_gradient(jnp.maximum(t - t_last, 0)), z, args)
-        # A run with invalid input is not integrated: with dz = 0 it takes a few steps,
-        # not its (maybe NaN or unbounded) dynamics' step budget; its code says why.
-        return jnp.where(invalid == 0, dz, jnp.zeros_like(dz))
+        del args
+        return _field(t, z, prepared, invalid, t_last)
 
     term = diffrax.ODETerm(vector_field)
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
@@ -207,6 +204,20 @@ def _solve(
         jumps = jnp.where(inside, jumps, 2 * t1 + 1)
         controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
     y0 = model.initial_state()
+    if isinstance(adjoint, InterpolatedAdjoint):
+        ys, (result, num_steps, num_accepted, num_rejected) = interpolated_solve(
+            _field, prepared, y0, ts, jumps, None if jumps is None else inside, invalid,
+            t_last, rtol, atol, solver, max_steps,
+        )  # fmt: skip
+        return Solution(
+            ts=ts,
+            ys=ys,
+            result=jnp.where(invalid == 0, result_code(result), invalid),
+            finite=jnp.all(jnp.isfinite(ys)),
+            num_steps=num_steps,
+            num_accepted_steps=num_accepted,
+            num_rejected_steps=num_rejected,
+        )
     sol = diffrax.diffeqsolve(
         term,
         solver,
@@ -231,6 +242,19 @@ def _solve(
         num_accepted_steps=stats["num_accepted_steps"],
         num_rejected_steps=stats["num_rejected_steps"],
     )
+
+
+def _field(t, z, prepared: Model, invalid: Array, t_last: Array):
+    """The vector field that `_solve` integrates: ``prepared``'s, with stage times clamped
+    to the run's end ``t_last`` and zero for a run whose inputs failed a check."""
+    # A stage time t0 + c h with c = 1 can round one ulp past t1: its value is clamped,
+    # but its derivative is t's own. (jnp.minimum would pass half of it at a tie
+    # t == t_last, and none past it: the last step's dependence on the run's end,
+    # hence every gradient through save times that move with a parameter, was wrong.)
+    dz = prepared.vector_field(t - jax.lax.stop_gradient(jnp.maximum(t - t_last, 0)), z)
+    # A run with invalid input is not integrated: with dz = 0 it takes a few steps,
+    # not its (maybe NaN or unbounded) dynamics' step budget; its code says why.
+    return jnp.where(invalid == 0, dz, jnp.zeros_like(dz))
 
 
 def _input_error(model: Model) -> Array:

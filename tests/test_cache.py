@@ -103,6 +103,28 @@ def test_second_process_loads_the_solve_from_the_cache(tmp_path):
     # first process may take longer on a loaded machine and be written by the second.
     assert {name for name in _entries(cache) if name.startswith("jit__solve-")} == solves
     assert not (tmp_path / "xdg").exists()
+    # Written under JAX's file lock (the cache has a size limit), each entry with the
+    # access time its eviction reads.
+    assert (cache / ".lockfile").is_file()
+    assert all((cache / name.replace("-cache", "-atime")).is_file() for name in _entries(cache))
+
+
+def test_jax_cache_is_locked(tmp_path):
+    """``filelock`` is there (a dependency), mole_jax's cache has the size limit under
+    which JAX locks it, and entries written without one get their access-time files."""
+    import filelock
+    import jax
+
+    assert filelock.FileLock
+    if jax.config.jax_compilation_cache_dir == str(_cache.default_cache_dir()):
+        assert jax.config.jax_compilation_cache_max_size == _cache.MAX_SIZE
+    (tmp_path / "abc-cache").write_bytes(b"entry")
+    (tmp_path / "old-cache").write_bytes(b"entry")
+    (tmp_path / "old-atime").write_bytes(b"12345678")
+    assert _cache._locks(tmp_path)
+    mtime = (tmp_path / "abc-cache").stat().st_mtime_ns
+    assert (tmp_path / "abc-atime").read_bytes() == mtime.to_bytes(8, "little")
+    assert (tmp_path / "old-atime").read_bytes() == b"12345678"
 
 
 def test_opt_out_and_user_settings_are_respected(tmp_path):

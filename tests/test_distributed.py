@@ -1,12 +1,14 @@
 """Sweeps on Dask: a real scheduler and two workers on loopback, a worker killed mid-sweep,
-a local cluster; each equal, member by member, to the sweep in one process (which does
-not import dask).
+a local cluster, the same over TLS with temporary certificates (a client without them
+refused); each equal, member by member, to the sweep in one process (which does not
+import dask). A plain scheduler off loopback gets a warning.
 
 Every process here listens on 127.0.0.1 only, is bounded in time and is ended in a
 ``finally``. One cheap open-loop sweep (1 s simulated, ``rtol = 1e-4``, 5 saved states,
 chunks of 2) serves every test, so each worker process compiles once.
 """
 
+import asyncio
 import json
 import os
 import pathlib
@@ -26,7 +28,7 @@ distributed = pytest.importorskip(
 
 import mole_jax  # noqa: E402
 from mole_jax._sweep import COLUMNS, SUMMARY_UNITS, flat_members  # noqa: E402
-from mole_jax._sweep._distributed import worker_devices  # noqa: E402
+from mole_jax._sweep._distributed import exposure, worker_devices  # noqa: E402
 from mole_jax.cli import main  # noqa: E402
 
 BASE = {"drive": {"duration": 1.0}, "solver": {"rtol": 1e-4}}
@@ -256,12 +258,110 @@ def test_scheduler_and_two_workers_killed_worker(tmp_path, reference):
             log.close()
 
 
-def test_local_cluster(tmp_path, reference):
+def _certificates(root: pathlib.Path) -> dict[str, pathlib.Path]:
+    """A temporary self-signed certificate and its key, in files: the CA of every role
+    (scheduler, workers, client), as `Security.temporary` makes it for one cluster."""
+    sec = distributed.security.Security.temporary()
+    files = {"ca": root / "ca.pem", "cert": root / "cert.pem", "key": root / "key.pem"}
+    files["ca"].write_text(sec.tls_ca_file)
+    files["cert"].write_text(sec.tls_client_cert)
+    files["key"].write_text(sec.tls_client_key)
+    files["key"].chmod(0o600)
+    return files
+
+
+async def _connect_once(address: str, security) -> None:
+    """Open and close one Dask connection to ``address`` (`distributed.comm.connect`)."""
+    from distributed.comm import connect
+
+    args = security.get_connection_args("client") if security is not None else {}
+    comm = await connect(address, timeout="5s", **args)
+    await comm.close()
+
+
+def test_tls_scheduler_and_two_workers(tmp_path, reference, capsys):
+    """(d) A ``tls://`` scheduler and two workers with temporary certificates: the sweep
+    through ``--scheduler tls://... --tls-ca-file --tls-cert --tls-key`` equals the
+    single-process one; a connection with a certificate the scheduler's CA did not sign,
+    or in plain TCP, is refused, and so is the CLI without the certificate options (one
+    line, exit 2)."""
+    root = tmp_path / "tls"
+    root.mkdir()
+    certs = _certificates(root)
+    tls = ["--tls-ca-file", str(certs["ca"]), "--tls-cert", str(certs["cert"]),
+           "--tls-key", str(certs["key"])]  # fmt: skip
+    procs, logs = [], []
+
+    def start(name, args):
+        log = open(root / f"{name}.log", "w")  # noqa: SIM115  (closed in finally)
+        logs.append(log)
+        cmd = [sys.executable, "-m", "dask", *args]
+        procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
+
+    try:
+        sched_file = root / "scheduler.json"
+        start(
+            "scheduler",
+            ["scheduler", "--protocol", "tls", "--host", "127.0.0.1", "--port", "0",
+             "--no-dashboard", "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
+             str(sched_file), "--idle-timeout", "300", *tls],
+        )  # fmt: skip
+        _wait_for(sched_file.exists, START_S, "the scheduler's address")
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tls://127.0.0.1:")
+        for name in ("w1", "w2"):
+            start(
+                name,
+                ["worker", address, "--nthreads", "1", "--no-nanny", "--no-dashboard",
+                 "--host", "127.0.0.1", "--death-timeout", "60", "--name", name, *tls],
+            )  # fmt: skip
+        security = distributed.security.Security(
+            tls_ca_file=str(certs["ca"]), tls_client_cert=str(certs["cert"]),
+            tls_client_key=str(certs["key"]), require_encryption=True,
+        )  # fmt: skip
+        with distributed.Client(address, timeout="30s", security=security) as client:
+            client.wait_for_workers(2, timeout=START_S)
+
+        # Refused: a certificate the scheduler's CA did not sign, and plain TCP to the TLS
+        # port (at the connection itself, without a Client's event-loop thread).
+        stranger = distributed.security.Security.temporary()
+        for where, sec in [(address, stranger), (address.replace("tls://", "tcp://"), None)]:
+            with pytest.raises((OSError, TimeoutError)):
+                asyncio.run(_connect_once(where, sec))
+        asyncio.run(_connect_once(address, security))  # the right one is let in
+        # And the command line without the certificate: one line, exit 2.
+        toml = tmp_path / "sweep.toml"
+        toml.write_text(SWEEP_TOML)
+        refused = ["sweep", str(toml), "--out", str(tmp_path / "refused"), "--quiet"]
+        assert main([*refused, "--scheduler", address]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "could not connect" in err, err
+        assert "--tls-ca-file" in err
+
+        ds = _join(
+            *_bounded(lambda: _cli_sweep(tmp_path, "d", "--scheduler", address, *tls)),
+            SWEEP_S,
+            "the sweep on the TLS scheduler",
+        )
+        _assert_same(ds, reference)
+        assert "warning" not in capsys.readouterr().err
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        for p in procs:
+            p.wait(timeout=START_S)
+        for log in logs:
+            log.close()
+
+
+@pytest.mark.parametrize("security", [None, True], ids=["tcp", "tls"])
+def test_local_cluster(tmp_path, reference, security):
     """(c) ``--workers 2`` (here through `Sweep.run`, which the CLI calls with it; the CLI
     itself costs a second to plot): a local cluster of two worker processes gives the same
-    sweep."""
+    sweep; with ``security=True`` (``--tls``) over TLS, with temporary certificates."""
     sw = mole_jax._sweep.prepare(BASE, AXES, **OPTIONS)
-    run = _bounded(lambda: sw.run(store=tmp_path / "c.zarr", workers=2))
+    run = _bounded(lambda: sw.run(store=tmp_path / "c.zarr", workers=2, security=security))
     ds = _join(*run, SWEEP_S, "the sweep on a local cluster")
     _assert_same(ds, reference)
     timing = json.loads(ds.attrs["timing"])
@@ -279,6 +379,45 @@ def test_cli_dask_arguments(tmp_path, capsys, args, error):
     with pytest.raises(SystemExit) as e:
         main(["sweep", str(tmp_path / "sweep.toml"), *args])
     assert e.value.code == 2 and error in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args, error",
+    [
+        (["--workers", "2", "--tls-ca-file", "ca.pem"], "are for --scheduler"),
+        (["--scheduler", "tls://127.0.0.1:1", "--tls"], "is for --workers"),
+        (["--scheduler", "tcp://127.0.0.1:1", "--tls-ca-file", "x"], "need a tls:// scheduler"),
+        (["--scheduler", "tls://127.0.0.1:1", "--tls-ca-file", "nowhere.pem"], "no such file"),
+        (["--tls"], "are for --workers (--tls) or --scheduler"),
+    ],
+)
+def test_cli_tls_arguments(tmp_path, capsys, args, error):
+    """TLS options that do not fit: one line, exit 2, before any work."""
+    (tmp_path / "sweep.toml").write_text(SWEEP_TOML)
+    (tmp_path / "x").write_text("")
+    args = [str(tmp_path / a) if a.endswith(".pem") or a == "x" else a for a in args]
+    out = tmp_path / "out"
+    assert main(["sweep", str(tmp_path / "sweep.toml"), "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and error in err, err
+    assert not out.exists()
+
+
+def test_plain_scheduler_off_loopback_is_warned_about(tmp_path, capsys):
+    assert exposure("tcp://10.1.2.3:8786") is not None
+    assert exposure("10.1.2.3:8786") is not None  # Dask's default protocol: tcp
+    for safe in ("tcp://127.0.0.1:8786", "tcp://localhost:8786", "tcp://[::1]:8786",
+                 "tls://10.1.2.3:8786", "inproc://1.2.3.4/5/6"):  # fmt: skip
+        assert exposure(safe) is None, safe
+    # On the command line, before any work: here the sweep file is bad, so nothing runs.
+    (tmp_path / "bad.toml").write_text('[sweep]\n"plan.radus" = [1.0]\n')
+    argv = ["sweep", str(tmp_path / "bad.toml"), "--scheduler", "tcp://10.1.2.3:8786",
+            "--out", str(tmp_path / "out")]  # fmt: skip
+    assert main(argv) == 2
+    warning, error = capsys.readouterr().err.strip().splitlines()
+    assert warning.startswith("warning: --scheduler tcp://10.1.2.3:8786 is plain TCP")
+    assert "anyone who can reach" in warning and "run code as you" in warning
+    assert "plan.radus" in error
 
 
 def test_worker_devices_divide_the_chunk():

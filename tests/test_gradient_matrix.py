@@ -13,6 +13,7 @@ grad of a mean over ``vmap``            Rodas4P     PD independent, total memory
 ``vmap(grad)``                          Kvaerno5    PD lateral, constant soil
 ``jacrev`` (vector output)              Tsit5       open loop
 ``vmap(jacfwd)`` (``ForwardMode``)      Tsit5       open loop
+``vmap(grad)`` (interpolated adjoint)   Rodas4P2    PD lateral, smooth layered soil
 ======================================  ==========  ==========================================
 
 The tracking losses differentiate with respect to ``plan.speed`` (log) and
@@ -44,6 +45,8 @@ import mole_jax as mj
 
 FD_REL = 1e-2
 SAME_REL = 1e-5
+#: The continuous adjoint against the checkpointed gradient (each has its own error).
+ADJOINT_REL = 1e-2
 FD_STEP = 1e-4
 
 
@@ -170,6 +173,16 @@ class TestLayeredRodas4P2:
     def test_jacfwd_forward_mode_equals_reverse(self, batched):
         jac = jax.jit(jax.jacfwd(self.forward_loss))(self.points[2], self.widths[2])
         _assert_close(jac, batched[1][2], SAME_REL, "jacfwd against vmap(value_and_grad)")
+
+    def test_interpolated_adjoint_equals_checkpoint(self, batched):
+        """The continuous adjoint (`mole_jax.InterpolatedAdjoint`) against the checkpointed
+        reverse mode, on the smooth-layer members: two approximations of one derivative
+        (measured 2.8e-3 apart at rtol 1e-8, where the checkpointed one is within 5e-4 of
+        the finite differences; constant soil: `tests/test_adjoint.py`)."""
+        smooth = np.asarray(self.widths) > 0
+        loss = _tracking_loss(self.base, _solver(mj.Rodas4P2(), adjoint=mj.InterpolatedAdjoint()))
+        grads = jax.jit(jax.vmap(jax.grad(loss)))(self.points[smooth], self.widths[smooth])
+        _assert_close(grads, batched[1][smooth], ADJOINT_REL, "interpolated against checkpoint")
 
 
 class TestTotalMemoryRodas4P:

@@ -19,10 +19,12 @@ from ._keys import (
 from ._load import (
     Members as Members,
     RunConfig as RunConfig,
+    Values as Values,
     default_save_interval as default_save_interval,
     load_members as load_members,
     load_run as load_run,
     read_toml as read_toml,
+    resolve_values as resolve_values,
     with_values as with_values,
 )
 from ._render import (

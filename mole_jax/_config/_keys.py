@@ -24,6 +24,7 @@ from typing import Any, Literal
 
 import diffrax
 
+from .._adjoint import ADJOINTS
 from .._control import Actuation, OpenLoop, PDTracking
 from .._dynamics import Damping
 from .._plan import Plan
@@ -139,6 +140,7 @@ class Key:
     leaf: Callable[[Any], Any] | None = None
     alternative_of: tuple[str, ...] = ()
     example: Any = None
+    not_designable: str | None = None
 
     @property
     def table(self) -> str | None:
@@ -151,6 +153,27 @@ class Key:
     @property
     def sweepable(self) -> bool:
         return self.not_sweepable is None
+
+    @property
+    def why_not_designable(self) -> str | None:
+        """Why `mole_jax.design` cannot take the key as a variable (None: it can). Any
+        numeric key that builds the model is designable, known inputs included (a thrust,
+        a plan's speed); structural, derived and numerical keys are not."""
+        if self.not_designable is not None:
+            return self.not_designable
+        if self.structural:
+            return self.not_sweepable or "it changes the model's structure"
+        if self.alternative_of:
+            return f"a derived key: design {' or '.join(self.alternative_of)} instead"
+        if self.table == "solver":
+            return "it is a numerical setting"
+        if self.kind not in ("number", "numbers", "gravity"):
+            return "it is not a number"
+        return None
+
+    @property
+    def designable(self) -> bool:
+        return self.why_not_designable is None
 
     def applies(self, soil_model: str | None = None, mode: str | None = None) -> bool:
         """Whether the key belongs to a configuration of this soil model and mode."""
@@ -251,15 +274,18 @@ KEYS: tuple[Key, ...] = (
         leaf=_k("regolith.profile.k2"), example=[0.5, 50.0, 0.5]),
     Key("soil.interfaces", "m", "depths of the layer interfaces d_1 < d_2 < ... (Eq. 12)",
         kind="numbers", bounds=ANY, soil_models=("layered",), example=[2.0, 7.3],
-        not_fittable="interface depths must stay ordered", leaf=_k("regolith.profile.interfaces")),
+        not_fittable="interface depths must stay ordered", leaf=_k("regolith.profile.interfaces"),
+        not_designable="interface depths must stay ordered"),
     Key("soil.transition_width", "m",
         "w, logistic blend of neighbouring layers (0: the sharp step of Eq. 12)",
         default=_default(LayeredProfile, "transition_width"), bounds=NONNEGATIVE,
         soil_models=("layered",),
-        not_fittable="it may be 0 (sharp layers)", leaf=_k("regolith.profile.transition_width")),
+        not_fittable="it may be 0 (sharp layers)", leaf=_k("regolith.profile.transition_width"),
+        not_designable="it may be 0 (sharp layers)"),
     Key("soil.depth", "m", "depths of a tabulated profile, increasing (at least 2)",
         kind="numbers", soil_models=("table",), example=[0.0, 5.0, 10.0],
-        not_fittable="tabulated depths must stay ordered", leaf=_k("regolith.profile.depth")),
+        not_fittable="tabulated depths must stay ordered", leaf=_k("regolith.profile.depth"),
+        not_designable="tabulated depths must stay ordered"),
     Key("soil.slope_axial", "N/m^2", "delta_a, k1 = delta_a x (Eq. 13)",
         default=_default(LinearProfile, "slope_axial"),
         bounds=NONNEGATIVE, soil_models=("linear",), fittable=True,
@@ -344,12 +370,18 @@ KEYS: tuple[Key, ...] = (
         default=_default(Plan.dogleg, "speed"),
         bounds=POSITIVE, mode="tracking", not_fittable="it is the design, a known input"),
     Key("plan.duration", "s", "how long the run lasts", default_rule="path length / speed",
-        bounds=POSITIVE, mode="tracking", not_fittable="it is a known input"),
+        bounds=POSITIVE, mode="tracking", not_fittable="it is a known input",
+        not_designable="it follows the plan's length and speed: design plan.speed"),
     # [solver]
     Key("solver.method", "", "the ODE solver (Rosenbrock and ESDIRK solvers suit the stiff "
         "PD system)", kind="choice", default=_solver_name(type(_default(SolverConfig, "solver"))),
         choices=tuple(SOLVERS),
         structural=True, not_sweepable="it changes the compiled solver; run one sweep per method"),
+    Key("solver.adjoint", "", "how jax.grad differentiates a run: checkpoint (reverse mode "
+        "through the steps), forward (diffrax.ForwardMode, for jax.jacfwd), interpolated (the "
+        "continuous adjoint, docs/gradients.md)", kind="choice", default="checkpoint",
+        choices=tuple(ADJOINTS), structural=True,
+        not_sweepable="it changes the compiled gradient; sweeps do not differentiate"),
     Key("solver.rtol", "1", "relative tolerance of the adaptive step",
         default=_default(SolverConfig, "rtol"),
         bounds=POSITIVE, not_fittable="it is a numerical setting"),

@@ -23,6 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from .._adjoint import ADJOINTS
 from .._errors import ConfigError, check_known
 from .._outputs import scales
 from .._plan import radius_from_dls
@@ -362,6 +363,44 @@ def _load(raw: dict, overrides: dict[str, list] | None, label: str):
     return _finish(raw, given, structure, name, label, v, model, sc, lengths, size, batched)
 
 
+@dataclasses.dataclass(frozen=True)
+class Values:
+    """A validated batch's primary key values, before any model is built (a design's
+    traced map from variables to models starts here).
+
+    ``v`` maps every primary numeric key to ``(members, ...)`` arrays (derived keys
+    resolved, ``drive.thrust_bar``/``drive.torque_bar`` turned into N and N m); ``given``
+    names the keys the configuration or the overrides gave (a key not given may follow
+    another: ``damping.cy`` follows ``damping.cx``, ``soil.k2`` follows ``soil.k1`` by
+    ``soil.k2_over_k1``).
+    """
+
+    structure: Structure
+    v: dict
+    given: frozenset
+    size: int
+
+
+def resolve_values(base: dict, overrides: dict[str, list] | None = None) -> Values:
+    """Validate ``base`` with members' values of some keys (as `load_members`) and return
+    their primary values, unbuilt."""
+    raw = _without_alternatives(base, overrides or {})
+    structure, _ = _structure(raw)
+    for key in overrides or {}:
+        if key not in BY_NAME:
+            raise ConfigError(f"unknown key {key}")
+    given = _Given(raw, overrides, structure.soil_model)
+    _exclusive(given, structure)
+    v = _resolve(given, structure)
+    size = _size(v, overrides)
+    v = {k: np.broadcast_to(a, (size, *a.shape[1:])) for k, a in v.items()}
+    if given.present("drive.thrust_bar") or given.present("drive.torque_bar"):
+        _, sc, _ = _build_batch(structure, v)
+        v = _drive_bars(given, v, sc, True)
+    names = frozenset(k.name for k in KEYS if given.present(k.name))
+    return Values(structure=structure, v=v, given=names, size=size)
+
+
 def _model_and_scales(structure: Structure, v: dict):
     """The model, its `scales` and, where it tracks a plan, the plan's length (m) and
     duration (s): computed here, in the one compiled program, not by eager operations
@@ -445,11 +484,15 @@ def _finish(raw, given, structure, name, label, v, model, sc, lengths, size, bat
         t1,
         batched,
     )
+    adjoint = check.choice(
+        BY_NAME["solver.adjoint"], solver_t.get("adjoint", BY_NAME["solver.adjoint"].default)
+    )
     solver = SolverConfig(
         solver=SOLVERS[structure.method](),
         rtol=float(np.ravel(v["solver.rtol"])[0]),
         atol=float(np.ravel(v["solver.atol"])[0]),
         max_steps=structure.max_steps,
+        adjoint=ADJOINTS[adjoint](),
     )
     if batched:
         return Members(

@@ -106,9 +106,10 @@ def configuration_markdown() -> str:
         "",
         "A run configuration is a TOML file (`mole-jax simulate run.toml`); a sweep file is",
         "a run configuration plus a `[sweep]` table of dotted keys -> value lists; a",
-        "calibration study names dotted keys to fit. `mole-jax config` prints the complete",
-        "default configuration. Units are SI unless stated; DLS is in deg/30 m; the model",
-        "behind each key is in [model.md](model.md).",
+        "calibration study names dotted keys to fit, and a design study keys to design",
+        "([design.md](design.md) lists its `[design]` table). `mole-jax config` prints the",
+        "complete default configuration. Units are SI unless stated; DLS is in deg/30 m; the",
+        "model behind each key is in [model.md](model.md).",
         "",
         "- **structural** keys change the compiled program (one sweep per value); every",
         "  other key is data: a new value reuses the compiled solve.",
@@ -118,8 +119,8 @@ def configuration_markdown() -> str:
         "  with neither, the run tracks the default plan.",
         "",
     ]
-    header = "| key | unit | default | allowed | sweepable | fittable | meaning |"
-    rule = "|---|---|---|---|---|---|---|"
+    header = "| key | unit | default | allowed | sweepable | fittable | designable | meaning |"
+    rule = "|---|---|---|---|---|---|---|---|"
     groups = [("top level", [k for k in KEYS if k.table is None])]
     groups += [(f"[{t}]: {_TITLES[t]}", [k for k in KEYS if k.table == t]) for t in TABLES]
     for title, keys in groups:
@@ -142,6 +143,7 @@ def configuration_markdown() -> str:
                 k.allowed(),
                 _md_yes(k.sweepable, k.not_sweepable),
                 _md_yes(k.fittable, k.not_fittable),
+                _md_yes(k.designable, k.why_not_designable),
                 meaning,
             ]
             out.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")

@@ -32,9 +32,15 @@ SUMMARY_UNITS = {
     "path_length": "m",
     "num_steps": "1",
 }
+#: Per-member variables a failed member keeps: what it was asked to do and how many steps
+#: its solver took (how far a step budget got it). Every other summary variable is a
+#: result, NaN for a member whose status is not "ok" however much of its trajectory was
+#: computed: a partial trajectory's maximum or mean is not the member's, and one rule for
+#: every column and plot is what a reader can rely on.
+KEPT_WHEN_FAILED = ("duration", "path_length", "num_steps")
 #: Summary variables named apart from the trajectory columns they total (``work``).
 _SUMMARY_SOURCE = {"total_work": "work", "total_dissipation": "dissipation"}
-#: Columns of ``summary.csv`` after the swept values (README.md, Parametric sweeps; then more).
+#: Columns of ``summary.csv`` after the swept values (docs/sweeps.md; then more).
 SUMMARY_CSV_COLUMNS = (
     "final_x",
     "final_y",
@@ -146,6 +152,11 @@ def chunk_summaries(sw, index: np.ndarray, r) -> dict[str, np.ndarray]:
             v = np.asarray(m[_SUMMARY_SOURCE.get(name, name)], dtype=float)
         out[name] = v
     out["status"] = status_messages(r.result, r.finite)
+    failed = out["status"] != "ok"
+    if failed.any():
+        for name in SUMMARY_UNITS:
+            if name not in KEPT_WHEN_FAILED:
+                out[name] = np.where(failed, np.nan, out[name])
     out["warnings"] = np.asarray(
         ["; ".join(sw.members.warnings[int(i)]) for i in index], dtype=object
     )
@@ -270,7 +281,17 @@ def summary_rows(keys, values, per, start: int = 0) -> tuple[list[str], list[tup
     key -> the block's values) and ``per`` (per-member variable -> the block's values)."""
     header = [*keys, *SUMMARY_CSV_COLUMNS, "member"]
     k = len(per["status"])
-    cols = [values[key] for key in keys] + [per[_CSV_SOURCE.get(c, c)] for c in SUMMARY_CSV_COLUMNS]
+    # A store written before failed members' results were NaN (`KEPT_WHEN_FAILED`) gets
+    # the same blank cells.
+    failed = np.asarray(per["status"]) != "ok"
+
+    def column(c):
+        v = per[_CSV_SOURCE.get(c, c)]
+        if failed.any() and _CSV_SOURCE.get(c, c) in SUMMARY_UNITS and c not in KEPT_WHEN_FAILED:
+            v = np.where(failed, np.nan, np.asarray(v, dtype=float))
+        return v
+
+    cols = [values[key] for key in keys] + [column(c) for c in SUMMARY_CSV_COLUMNS]
     # Python scalars column by column (``tolist``), not element by element.
     cols = [np.asarray(col).tolist() for col in cols] + [range(start, start + k)]
     return header, list(zip(*cols, strict=True))

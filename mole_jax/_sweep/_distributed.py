@@ -19,17 +19,29 @@ scheduler recompute chunks already written. A chunk that still fails is an error
 the chunk and its members, raised once every other chunk has finished (those are in the
 store, so ``--resume`` runs only the failed ones).
 
+**Security.** A Dask scheduler runs whatever a client sends it, and its workers run it as
+the user who started them: anyone who can reach a plain ``tcp://`` scheduler's port can
+run code as that user. ``tls://`` addresses with certificates (``security``: a
+`distributed.security.Security`, the files of `tls_files`, or Dask's own configuration,
+``distributed.comm.tls``) make the scheduler accept only clients and workers whose
+certificates its CA signed, and encrypt the traffic; a local cluster can use temporary
+certificates made for it (``security=True``; needs the ``cryptography`` package).
+`exposure` is the warning for a plain address that is not on loopback.
+
 Dask is an optional dependency (``pip install mole_jax[distributed]``): it is imported
 here, inside `run_on_dask`, so a sweep in one process never imports it.
 """
 
 import contextlib
 import hashlib
+import ipaddress
 import json
 import logging
 import os
 import pathlib
+import socket
 import time
+import urllib.parse
 from collections.abc import Iterator
 
 import numpy as np
@@ -80,6 +92,71 @@ def _failure(sweep, chunks, failed: list[tuple[int, BaseException]]) -> Simulati
     )
 
 
+def tls_files(ca_file=None, cert=None, key=None) -> dict:
+    """A client's TLS credentials from files: the CA that signed the scheduler's and
+    workers' certificates, and this client's certificate and key (the key may be in the
+    certificate file), as `distributed.security.Security` arguments. Raises `SweepError`
+    for a file that is not there, before any work."""
+    given = {"tls_ca_file": ca_file, "tls_client_cert": cert, "tls_client_key": key}
+    names = {"tls_ca_file": "--tls-ca-file", "tls_client_cert": "--tls-cert",
+             "tls_client_key": "--tls-key"}  # fmt: skip
+    for k, path in given.items():
+        if path is not None and not pathlib.Path(path).is_file():
+            raise SweepError(f"sweep: {names[k]} {path}: no such file")
+    if ca_file is None or cert is None:
+        raise SweepError(
+            "sweep: a tls:// scheduler needs the CA certificate (--tls-ca-file) and this "
+            "client's certificate (--tls-cert, and --tls-key unless the key is in it)"
+        )
+    return {k: str(v) for k, v in given.items() if v is not None}
+
+
+def exposure(address: str) -> str | None:
+    """The warning for a scheduler ``address`` that is plain (``tcp://``, or no protocol)
+    on a host that is not loopback, or None (``tls://``, or loopback)."""
+    scheme, sep, _ = address.partition("://")
+    if sep and scheme.lower() not in ("tcp", "ws"):
+        return None
+    host = urllib.parse.urlsplit(address if sep else f"tcp://{address}").hostname or ""
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        try:
+            loopback = all(
+                ipaddress.ip_address(info[4][0]).is_loopback
+                for info in socket.getaddrinfo(host, None)
+            )
+        except (OSError, UnicodeError, ValueError):
+            loopback = False
+    if loopback:
+        return None
+    return (
+        f"--scheduler {address} is plain TCP on a network address: anyone who can reach "
+        "that port can run code as you on the scheduler's workers, and read the sweep's "
+        "data on the way; use a tls:// scheduler with certificates (--tls-ca-file, "
+        "--tls-cert, --tls-key; docs/sweeps.md)"
+    )
+
+
+def _security(distributed, security, local: bool):
+    """``security`` as a `distributed.security.Security`, or None (Dask's configuration)."""
+    if security is None or isinstance(security, distributed.security.Security):
+        return security
+    if security is True:
+        if not local:
+            raise SweepError("sweep: temporary certificates (--tls) are for --workers only")
+        try:
+            return distributed.security.Security.temporary()
+        except ImportError:
+            raise SweepError(
+                "sweep: --tls makes temporary certificates with the cryptography package, "
+                "which is not installed: pip install 'mole_jax[distributed]'"
+            ) from None
+    if isinstance(security, dict):
+        return distributed.security.Security(require_encryption=True, **security)
+    raise TypeError(f"security: a Security, a dict of its arguments or True, not {security!r}")
+
+
 def worker_devices(cores: int, workers: int, chunk_size: int) -> int:
     """XLA CPU devices per local worker: an equal share of the ``cores`` (at least one),
     lowered to a divisor of ``chunk_size`` so that the worker's `prepare` keeps the
@@ -89,8 +166,9 @@ def worker_devices(cores: int, workers: int, chunk_size: int) -> int:
 
 
 @contextlib.contextmanager
-def _local_cluster(distributed, workers: int, chunk_size: int) -> Iterator:
-    """``workers`` worker processes on loopback, one thread each, no dashboard.
+def _local_cluster(distributed, workers: int, chunk_size: int, security=None) -> Iterator:
+    """``workers`` worker processes on loopback, one thread each, no dashboard; with
+    ``security`` (a `distributed.security.Security`), over TLS.
 
     Each worker gets its share of this machine's cores as XLA CPU devices
     (`worker_devices`), so the workers together use the cores once, not once each. The
@@ -117,6 +195,7 @@ def _local_cluster(distributed, workers: int, chunk_size: int) -> Iterator:
                 scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                 silence_logs=logging.ERROR,
                 env=env,
+                **({"security": security, "protocol": "tls://"} if security else {}),
             )
         with cluster:
             yield cluster
@@ -128,13 +207,23 @@ def _local_cluster(distributed, workers: int, chunk_size: int) -> Iterator:
                 os.environ[k] = v
 
 
-def _connect(distributed, scheduler: str):
+def _connect(distributed, scheduler: str, security=None):
     try:
-        return distributed.Client(scheduler, timeout="30s")
-    except (OSError, TimeoutError, ValueError) as e:
+        # Not the default client: a Client that fails to connect is never closed, and as
+        # the default it would leave Dask's configuration pointing at it.
+        return distributed.Client(scheduler, timeout="30s", security=security, set_as_default=False)
+    except (OSError, TimeoutError, ValueError, TypeError) as e:
+        hint = (
+            "check the certificates (--tls-ca-file, --tls-cert, --tls-key, or Dask's "
+            "distributed.comm.tls configuration): they must be signed by the CA the "
+            "scheduler trusts"
+            if scheduler.lower().startswith("tls://")
+            else "start one with 'dask scheduler' and give its address, e.g. --scheduler "
+            "tls://HOST:8786 (or tcp:// on a trusted network)"
+        )
+        why = " ".join(str(e).split()) or type(e).__name__
         raise SweepError(
-            f"sweep: could not connect to the Dask scheduler at {scheduler} ({e}); start one "
-            "with 'dask scheduler' and give its address, e.g. --scheduler tcp://HOST:8786"
+            f"sweep: could not connect to the Dask scheduler at {scheduler} ({why}); {hint}"
         ) from None
 
 
@@ -144,6 +233,7 @@ def run_on_dask(
     *,
     workers: int | None = None,
     scheduler: str | None = None,
+    security=None,
     progress: AbstractProgressMeter,
 ) -> dict:
     """Run the chunks of ``sweep`` not yet done in ``store`` as Dask tasks.
@@ -154,7 +244,11 @@ def run_on_dask(
     - `store`: its `SweepStore` (``store.path``: where the workers write; it must be on a
       file system they share with this process).
     - `workers`: start a local cluster of this many worker processes (one thread each).
-    - `scheduler`: or the address of a running scheduler, ``tcp://HOST:PORT``.
+    - `scheduler`: or the address of a running scheduler, ``tls://HOST:PORT`` (or
+      ``tcp://``: see the module docstring).
+    - `security`: TLS credentials: a `distributed.security.Security`, a dict of its
+      arguments (`tls_files`), True (a local cluster only: temporary certificates made
+      for it), or None (Dask's configuration; a local cluster: none).
     - `progress`: the meter, stepped once per chunk as chunks finish (in any order).
 
     **Returns:** timing and task statistics: ``run_s`` (wall time from submitting to the
@@ -170,6 +264,7 @@ def run_on_dask(
     if workers is not None and (isinstance(workers, bool) or workers < 1):
         raise SweepError(f"sweep: --workers must be a positive integer, got {workers!r}")
     distributed = _import_distributed()
+    security = _security(distributed, security, local=workers is not None)
     from ._store import run_chunk_task, spec_to_json
 
     chunks = sweep.chunks()
@@ -190,12 +285,12 @@ def run_on_dask(
         if workers is not None:
             with progress.phase(f"starting a local Dask cluster of {workers} worker processes"):
                 cluster = stack.enter_context(
-                    _local_cluster(distributed, workers, sweep.chunk_size)
+                    _local_cluster(distributed, workers, sweep.chunk_size, security)
                 )
                 client = stack.enter_context(distributed.Client(cluster))
-            where = f"{workers} local Dask worker(s)"
+            where = f"{workers} local Dask worker(s)" + (" over TLS" if security else "")
         else:
-            client = stack.enter_context(_connect(distributed, scheduler))
+            client = stack.enter_context(_connect(distributed, scheduler, security))
             where = f"the Dask scheduler at {scheduler}"
         n_workers = len(client.scheduler_info().get("workers", {}))
         if n_workers == 0:
@@ -219,7 +314,8 @@ def run_on_dask(
         task_s = 0.0
         failed: list[tuple[int, BaseException]] = []
         progress.init(f"sweep of {sweep.size} members on {where}", total=len(todo), unit="chunks")
-        for k, future in enumerate(distributed.as_completed(list(futures)), start=1):
+        completed = distributed.as_completed(list(futures), loop=client.loop)
+        for k, future in enumerate(completed, start=1):
             i = futures.pop(future)
             try:
                 task_s += float(future.result().get("seconds", 0.0))

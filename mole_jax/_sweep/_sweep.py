@@ -127,6 +127,7 @@ class Sweep:
         workers: int | None = None,
         scheduler: str | None = None,
         fsync: bool = True,
+        security=None,
     ):
         """Run the sweep; returns its `xarray.Dataset` (see `sweep`).
 
@@ -137,8 +138,8 @@ class Sweep:
         variables only, no trajectories (None, resuming: as the store was made).
         ``workers`` or ``scheduler``: run the chunks as Dask tasks (a local cluster of that
         many worker processes, or the scheduler at that address) that write into
-        ``store``. ``fsync``: sync each chunk's files to disk before flagging it done
-        (`open_store`).
+        ``store``; ``security``: their TLS credentials (`run_on_dask`). ``fsync``: sync
+        each chunk's files to disk before flagging it done (`open_store`).
         """
         # The dataset at the end needs xarray (and pandas), about 0.8 s to import: in a
         # thread while the sweep runs, which leaves Python's lock free for most of it.
@@ -157,6 +158,7 @@ class Sweep:
             workers=workers,
             scheduler=scheduler,
             fsync=fsync,
+            security=security,
         )
         return sink.dataset()
 
@@ -170,21 +172,41 @@ class Sweep:
         workers: int | None = None,
         scheduler: str | None = None,
         fsync: bool = True,
+        security=None,
+        lock: bool = True,
     ):
         """Run the sweep into the zarr store at ``store`` (arguments as `run`) and close
         it; returns the `SweepStore`, whose ``dataset()`` is what `run` returns. Unlike
         `run`, nothing here imports xarray: ``summary.csv`` of a large sweep is written
-        from the store (``write_summary_csv``) without it."""
-        from ._store import open_store
+        from the store (``write_summary_csv``) without it.
+
+        ``lock``: hold ``<store>.lock`` for the run (`mole_jax._lock`), so that another
+        process writing the same store is refused (`mole_jax._lock.LockedError`, a
+        `ConfigError`); False where the caller holds a lock that covers the store (the
+        command line locks its whole output folder)."""
+        from .._lock import hold
 
         progress = progress or QuietProgressMeter()
+        if not lock:
+            return self._run_to_store(store, progress, resume, summaries_only, workers,
+                                      scheduler, fsync, security)  # fmt: skip
+        with hold(store, "mole_jax sweep", f"the sweep store {store}") as held:
+            if held.took_over:
+                progress.message(held.took_over)
+            return self._run_to_store(store, progress, resume, summaries_only, workers,
+                                      scheduler, fsync, security)  # fmt: skip
+
+    def _run_to_store(self, store, progress, resume, summaries_only, workers, scheduler,
+                      fsync, security):  # fmt: skip
+        from ._store import open_store
+
         distributed = workers is not None or scheduler is not None
         if distributed or resume:
             opened = dict(resume=resume, summaries_only=summaries_only, fsync=fsync)
             sink = open_store(store, self, **opened)
             checked = _repair(sink, progress) if resume else {}
             if distributed:
-                timing, memory = _run_on_dask(self, progress, sink, workers, scheduler)
+                timing, memory = _run_on_dask(self, progress, sink, workers, scheduler, security)
             else:
                 timing, memory = _run(self, progress, sink)
             sink.close({**timing, **checked}, memory)
@@ -356,6 +378,7 @@ def sweep(
     workers: int | None = None,
     scheduler: str | None = None,
     fsync: bool = True,
+    security=None,
 ):
     """Run a parametric sweep and return its results as an `xarray.Dataset`.
 
@@ -373,7 +396,8 @@ def sweep(
     - `progress`: an `AbstractProgressMeter`, or True for text on stderr.
     - `store`: a zarr store path (``.zarr``): each chunk is written into it as it
       finishes, so memory holds one chunk, and the dataset is read from it (lazily);
-      None: the results are held in memory.
+      None: the results are held in memory. The store is locked while it is written
+      (``<store>.lock``): another process writing it is refused (`ConfigError`).
     - `resume`: continue the ``store`` an interrupted run of this same sweep left,
       running only the chunks not yet in it (`SweepError` if it was another sweep's);
       the chunks it holds are verified against their checksums first, and those that
@@ -388,7 +412,9 @@ def sweep(
       `mole_jax._sweep._order`); results are in member order either way.
     - `workers`, `scheduler`: run the chunks on a local Dask cluster of ``workers``
       processes, or on the running Dask scheduler at ``scheduler`` (needs a ``store``
-      every worker can reach, and ``pip install mole_jax[distributed]``).
+      every worker can reach, and ``pip install mole_jax[distributed]``); `security`:
+      their TLS credentials (``True``: temporary ones for a local cluster; see
+      `mole_jax._sweep._distributed.run_on_dask`).
 
     **Returns:** an `xarray.Dataset` with dimensions ``(*swept keys, "progress")``:
     variables named as the trajectory columns (`mole_jax.TRAJECTORY_COLUMNS` and
@@ -419,6 +445,7 @@ def sweep(
         workers=workers,
         scheduler=scheduler,
         fsync=fsync,
+        security=security,
     )
 
 
@@ -557,14 +584,16 @@ def _run(sw: Sweep, progress, sink, runner=None, t_compile=None, start=None):
     return timing, memory
 
 
-def _run_on_dask(sw: Sweep, progress, store, workers, scheduler):
+def _run_on_dask(sw: Sweep, progress, store, workers, scheduler, security=None):
     """Run the chunks ``store`` has not recorded as done as Dask tasks; the run's timing
     and memory figures."""
     from ._distributed import run_on_dask
 
     start = time.perf_counter()
     resumed = len(store.done_chunks())
-    stats = run_on_dask(sw, store, workers=workers, scheduler=scheduler, progress=progress)
+    stats = run_on_dask(
+        sw, store, workers=workers, scheduler=scheduler, security=security, progress=progress
+    )
     memory = {
         "bytes_per_member": sw.bytes_per_member,
         "chunk_size": sw.chunk_size,

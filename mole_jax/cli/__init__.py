@@ -2,10 +2,19 @@
 
 Every command that writes takes the shared output options (``--out``, ``--force``,
 ``--quiet``; see `_output`), checks its output folder before any work and writes it
-atomically. Bad input exits 2 with one line ``mole-jax CMD: error: ...``; a solver failure
-exits 3; a calibration whose fit was written but one of whose analyses failed exits 4
-(partial); Ctrl-C exits 130 having written nothing. The console script is `entry`, which
-exits as soon as `main` returns, without the interpreter's teardown.
+atomically, holding a lock on it (``DIR.lock`` beside it) for the whole command. Exit
+statuses:
+
+- 0: done.
+- 2: bad input, with one line ``mole-jax CMD: error: ...``; also an output folder that
+  another run is writing (the line names its PID and host).
+- 3: a solver failure (``simulate``, ``calibrate``); a sweep all of whose members failed.
+- 4: a calibration whose fit was written but one of whose analyses failed (partial).
+- 5: a sweep some of whose members failed (its files are written; stderr names them).
+- 130: Ctrl-C, having written nothing (a sweep keeps its finished chunks).
+
+``sweep --verify`` exits 1 for a store with chunks missing or corrupt. The console script
+is `entry`, which exits as soon as `main` returns, without the interpreter's teardown.
 """
 
 import argparse
@@ -21,6 +30,7 @@ COMMANDS = {
     "simulate": "mole_jax.cli.simulate",
     "sweep": "mole_jax.cli.sweep",
     "calibrate": "mole_jax.cli.calibrate",
+    "design": "mole_jax.cli.design",
     "figures": "mole_jax.cli.figures",
     "config": "mole_jax.cli.config",
 }
@@ -34,6 +44,10 @@ Units are SI (m, kg, s, N, rad) throughout; dogleg severity (DLS) is in deg/30 m
 Every command that writes puts its files into --out (default: a new folder under
 ./mole-out/; an existing folder must be empty unless --force) and prints where; bad input
 gets a one-line error naming the key or file, before any work is done.
+
+Exit status: 0 done; 2 bad input, or an --out folder another run is writing (one writer
+per folder); 3 solver failure, or a sweep whose members all failed; 4 calibration
+written, an analysis failed; 5 sweep written, some members failed; 130 interrupted.
 """
 
 _EPILOG = "Run 'mole-jax COMMAND --help' for a command's options and files."
@@ -74,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from .._errors import ConfigError
     from .._simulate import SimulationError
+    from ._output import release_outputs
 
     try:
         return int(args.func(args) or 0)
@@ -88,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
             what = "nothing written"
         print(f"mole-jax {args.command}: interrupted; {what}", file=sys.stderr)
         return 130
+    finally:
+        release_outputs()
 
 
 def entry() -> None:

@@ -2,17 +2,29 @@
 
 `add_output_arguments` adds them to a subcommand's parser; `resolve_output` checks the
 folder before the command does any work (a file, a non-empty folder without ``--force``,
-an unwritable place: a one-line error, exit 2) and gives the folder and the progress meter.
+an unwritable place: a one-line error, exit 2), locks it for this process (`mole_jax._lock`:
+a second writer of the same folder is refused with a one-line error naming this one, exit
+2) and gives the folder and the progress meter. The lock is held until `release_outputs`,
+which `mole_jax.cli.main` calls when the command returns or fails, so it covers the whole
+command: its work, and its files moved into the folder (or the staged folder renamed onto
+it). A command gets all of this by calling `resolve_output` before its work.
 """
 
 import argparse
 import contextlib
 import dataclasses
 import pathlib
+import sys
 from collections.abc import Iterator
 
 from .._io import atomic_dir, check_out_dir, default_out_dir
+from .._lock import LockedError, OutputLock, hold
 from .._progress import AbstractProgressMeter, progress_meter
+
+#: Locks of the outputs this process's command writes, released by `release_outputs`.
+_HELD: list[OutputLock] = []
+#: Default folders (``./mole-out/<command>-<time>``) tried while other runs hold them.
+_DEFAULT_TRIES = 20
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,6 +51,7 @@ class Output:
 
     path: pathlib.Path
     meter: AbstractProgressMeter
+    lock: OutputLock | None = None
 
     @contextlib.contextmanager
     def stage(self, *, announce: bool = True) -> Iterator[pathlib.Path]:
@@ -51,8 +64,32 @@ class Output:
             yield stack.enter_context(atomic_dir(self.path))
 
 
-def resolve_output(args: argparse.Namespace, command: str) -> Output:
-    """Check ``args.out`` (or pick a new folder under ``./mole-out/``) before any work;
-    raises `mole_jax.ConfigError` (exit 2) if the command could not write there."""
-    path = args.out if args.out is not None else default_out_dir(command)
-    return Output(path=check_out_dir(path, force=args.force), meter=progress_meter(args.quiet))
+def resolve_output(args: argparse.Namespace, command: str, what: str | None = None) -> Output:
+    """Check ``args.out`` (or pick a new folder under ``./mole-out/``) before any work,
+    and lock it until `release_outputs`; raises `mole_jax.ConfigError` (exit 2) if the
+    command could not write there, `mole_jax._lock.LockedError` (a ConfigError) if another
+    process is writing it. ``what``: how a refused writer's message names the folder
+    (default ``--out DIR``). Taking over a lock file a killed run left is said on stderr."""
+    for _ in range(_DEFAULT_TRIES):
+        path = args.out if args.out is not None else default_out_dir(command)
+        path = check_out_dir(path, force=args.force)
+        try:
+            lock = hold(path, f"mole-jax {command}", what or f"--out {path}")
+            break
+        except LockedError:
+            # A default folder named in the same second by another run: take the next.
+            if args.out is not None:
+                raise
+    else:
+        raise LockedError(f"no free folder under ./mole-out/ for {command}: give --out DIR")
+    _HELD.append(lock)
+    if lock.took_over:
+        print(f"mole-jax {command}: {lock.took_over}", file=sys.stderr)
+    return Output(path=path, meter=progress_meter(args.quiet), lock=lock)
+
+
+def release_outputs() -> None:
+    """Release the locks `resolve_output` took (`mole_jax.cli.main` calls it at the end of
+    every command)."""
+    while _HELD:
+        _HELD.pop().release()

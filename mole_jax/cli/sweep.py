@@ -33,7 +33,12 @@ row per member: its swept values, then final_x, final_y, final_theta, max_Rc_ove
 max_F_over_P, rms_error, max_P, work, status, ...), sweep_depth.png (Rc/R and F/P
 against depth per member) and sweep_metrics.png (metrics against the swept values; the
 plots with trajectories under 200 MB). A member whose solver fails does not fail the
-others; its status says why.
+others; its status says why, every metric of it is blank in summary.csv (NaN in sweep.nc
+and sweep.zarr; only duration, path_length and num_steps are kept) and the plots leave it
+out. Exit status: 0 if every member succeeded, 5 if some failed, 3 if all failed (the
+files are written all the same, and stderr names the first failed members); 2 for bad
+input, or an output another run is writing (one writer per folder: a lock file
+DIR.lock beside it, held for the whole run, --resume included).
 
 Each chunk's files are synced to disk before the chunk is marked done, and a checksum
 (size and CRC-32) of each is recorded with the mark: --resume verifies every chunk marked
@@ -47,6 +52,10 @@ them), 2 if DIR holds no sweep store.
 #: Exit status of ``--verify`` for a store with chunks missing or corrupt (0: clean; 2, as
 #: for any bad input: no sweep store there).
 VERIFY_FAILED = 1
+#: Exit statuses of a sweep some of whose members failed, and of one all of whose members
+#: failed (as a failed ``simulate``); their files are written all the same.
+SOME_FAILED = 5
+ALL_FAILED = 3
 #: Members' plan warnings shown after the sweep (the rest are in sweep.nc).
 _SHOWN_WARNINGS = 3
 #: ``sweep.nc`` is written (and the dataset loaded for the plots) below this size, bytes.
@@ -121,9 +130,41 @@ def add_parser(sub) -> None:
     dask.add_argument(
         "--scheduler",
         metavar="ADDRESS",
-        help="run the chunks on a running Dask scheduler, e.g. tcp://HOST:8786 (dask "
-        "scheduler + dask worker, or dask-jobqueue on SLURM); --out must be on a file "
-        "system the workers share",
+        help="run the chunks on a running Dask scheduler, e.g. tls://HOST:8786 with "
+        "--tls-ca-file/--tls-cert/--tls-key (dask scheduler + dask worker, or "
+        "dask-jobqueue on SLURM); --out must be on a file system the workers share. A "
+        "plain tcp:// scheduler runs code from anyone who can reach its port: off "
+        "loopback, it gets a warning",
+    )
+    tls = p.add_argument_group(
+        "TLS for Dask",
+        "Without these, a tls:// scheduler uses Dask's own configuration (distributed.comm.tls).",
+    )
+    tls.add_argument(
+        "--tls-ca-file",
+        type=pathlib.Path,
+        metavar="FILE",
+        help="with --scheduler tls://...: the CA certificate that signed the scheduler's "
+        "and workers' certificates (PEM)",
+    )
+    tls.add_argument(
+        "--tls-cert",
+        type=pathlib.Path,
+        metavar="FILE",
+        help="with --scheduler tls://...: this client's certificate (PEM), signed by that CA",
+    )
+    tls.add_argument(
+        "--tls-key",
+        type=pathlib.Path,
+        metavar="FILE",
+        help="with --scheduler tls://...: this client's private key (PEM), unless it is in "
+        "--tls-cert",
+    )
+    tls.add_argument(
+        "--tls",
+        action="store_true",
+        help="with --workers N: the local cluster talks TLS, with temporary certificates "
+        "made for this run (other users of this machine cannot join it)",
     )
     p.set_defaults(func=run)
 
@@ -157,11 +198,17 @@ def run(args) -> int:
         return verify(args.verify, quiet=args.quiet)
     if args.sweep_file is None:
         raise OutputError("sweep: give a sweep file (SWEEP.toml), or --verify DIR")
+    options = _dask_options(args)  # bad TLS options: refused before any work
     preload_zarr()  # the store's library, while the sweep file is read and validated
 
     if args.resume:
         # The folder holds the store of the run being resumed: not empty, by design.
-        output = resolve_output(argparse.Namespace(**{**vars(args), "force": True}), "sweep")
+        # Locked for the whole run: a second --resume of the same store is refused.
+        output = resolve_output(
+            argparse.Namespace(**{**vars(args), "force": True}),
+            "sweep",
+            what=f"--resume: the sweep store in {args.out}",
+        )
         if not (output.path / STORE_NAME / "zarr.json").is_file():
             raise OutputError(
                 f"--resume: {output.path} has no sweep store ({STORE_NAME}) to resume; run "
@@ -187,15 +234,13 @@ def run(args) -> int:
         )
     store = output.path / STORE_NAME
     output.path.mkdir(parents=True, exist_ok=True)
-    options = {
-        k: getattr(args, k) for k in ("workers", "scheduler") if getattr(args, k, None) is not None
-    }
     result = sw.run_to_store(
         store,
         meter,
         resume=args.resume,
         summaries_only=summaries_only,
         fsync=args.fsync,
+        lock=False,  # the output folder's lock covers its store
         **options,
     )
     summaries_only = result.summaries_only
@@ -244,7 +289,73 @@ def run(args) -> int:
         )
     )
     _print_warnings(result, "sweep.nc" if netcdf else STORE_NAME)
+    if failed:
+        return _report_failed(result, failed)
     return 0
+
+
+def _report_failed(result, failed: int) -> int:
+    """``mole-jax sweep: N of M members failed ...`` on stderr, with the first few failed
+    members and their statuses; the exit status (`SOME_FAILED` or `ALL_FAILED`)."""
+    from .._sweep import coordinate
+
+    status = [str(s) for s in result.read("status")]
+    hit = [i for i, s in enumerate(status) if s != "ok"]
+    spec = result.sweep.spec
+    columns = spec.columns()
+    values = {k: coordinate(columns[k]) for k in spec.axes}
+    code = ALL_FAILED if failed == len(status) else SOME_FAILED
+    what = f"all {failed} members" if code == ALL_FAILED else f"{failed} of {len(status)} members"
+    print(
+        f"mole-jax sweep: {what} failed (exit status {code}); their status says why, and "
+        "their metrics are blank in summary.csv, NaN in the datasets and not drawn"
+        + (f"; the first {_SHOWN_WARNINGS}:" if len(hit) > _SHOWN_WARNINGS else ":"),
+        file=sys.stderr,
+    )
+    for i in hit[:_SHOWN_WARNINGS]:
+        print(f"  member {i} ({_member_label(values, i)}): {status[i]}", file=sys.stderr)
+    return code
+
+
+def _dask_options(args) -> dict:
+    """``workers``, ``scheduler`` and ``security`` for `Sweep.run_to_store` from the
+    options; `SweepError` for TLS options that do not fit, and the warning for a plain
+    scheduler off loopback on stderr."""
+    from .._sweep import SweepError
+    from .._sweep._distributed import exposure, tls_files
+
+    files = [args.tls_ca_file, args.tls_cert, args.tls_key]
+    options = {}
+    if args.workers is not None:
+        options["workers"] = args.workers
+        if any(f is not None for f in files):
+            raise SweepError(
+                "sweep: --tls-ca-file, --tls-cert and --tls-key are for --scheduler; a local "
+                "cluster (--workers) uses temporary certificates with --tls"
+            )
+        if args.tls:
+            options["security"] = True
+    elif args.scheduler is not None:
+        options["scheduler"] = args.scheduler
+        if args.tls:
+            raise SweepError(
+                "sweep: --tls (temporary certificates) is for --workers; a --scheduler "
+                "tls://... takes --tls-ca-file, --tls-cert and --tls-key"
+            )
+        secure = args.scheduler.lower().startswith("tls://")
+        if any(f is not None for f in files):
+            if not secure:
+                raise SweepError(
+                    f"sweep: --tls-ca-file, --tls-cert and --tls-key need a tls:// scheduler "
+                    f"address, not {args.scheduler}"
+                )
+            options["security"] = tls_files(*files)
+        warning = exposure(args.scheduler)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
+    elif args.tls or any(f is not None for f in files):
+        raise SweepError("sweep: the TLS options are for --workers (--tls) or --scheduler")
+    return options
 
 
 def verify(folder: pathlib.Path, quiet: bool = False) -> int:
