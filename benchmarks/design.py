@@ -1,12 +1,13 @@
 """Design end to end: ``mole-jax design`` on the shipped study (a), cold and warm, and a
-16-point Pareto front (study (c)), as a user runs them.
+16-point Pareto front (study (c)), warm, as a user runs them.
 
     python benchmarks/design.py [--quick] [--repeats N]
 
 Cold: a new process with an empty compilation cache (``MOLE_JAX_CACHE_DIR`` set to a new
 folder). Warm: a new process with that cache filled by the cold run. Each is the wall time
 of the whole command, files written, medians over ``--repeats`` runs (the cold run once
-per repeat, each with its own empty cache). Writes ``benchmarks/results/design.json``.
+per repeat, each with its own empty cache); the front runs twice, its first run compiling
+its own program. Writes ``benchmarks/results/design.json``.
 """
 
 import argparse
@@ -54,12 +55,15 @@ def main() -> None:
             cold.append(_run(["design", str(STUDY_A)], cache, tmp / "a"))
             warm.append(_run(["design", str(STUDY_A)], cache, tmp / "a"))
             argv = ["design", str(STUDY_C), "--pareto", "max_error", "--points", str(points)]
+            # The front's own program (one more output) compiles on its first run.
+            front_cold = _run(argv, cache, tmp / "c")
             front.append(_run(argv, cache, tmp / "c"))
         doc = json.loads((tmp / "a" / "design.json").read_text())
     result = {
         "study_a_cold_s": statistics.median(cold),
         "study_a_warm_s": statistics.median(warm),
         "pareto_points": points,
+        "pareto_first_s": front_cold,
         "pareto_warm_s": statistics.median(front),
         "pareto_over_study_a_warm": statistics.median(front) / statistics.median(warm),
         "runs": {"cold": cold, "warm": warm, "pareto": front},
