@@ -7,6 +7,9 @@ strict: true
 
 theme:
   name: material
+  # The system's fonts, not Google Fonts: the site loads nothing from other hosts, so it
+  # reads the same offline (and .ci/browser_check.py fails on any outside request).
+  font: false
   features:
     - navigation.sections
     - navigation.top
@@ -56,6 +59,7 @@ validation:
 nav:
   - Home: index.md
   - Running mole_jax: usage.md
+  - What it does to your process: process.md
   - The model: model.md
   - Configuration keys: configuration.md
   - Gradients: gradients.md

@@ -49,6 +49,7 @@ def _median(fn, repeats):
 
 
 def main(argv=None) -> int:
+    mole_jax.setup()  # the compilation cache and CPU devices, as the command line has them
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rtols", default="1e-4,1e-6,1e-8")
     parser.add_argument("--adjoints", default=",".join(ADJOINTS))

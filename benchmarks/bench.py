@@ -400,6 +400,7 @@ sys.path.insert(0, sys.argv[1])
 import numpy as np, jax, jax.numpy as jnp, equinox as eqx
 from jax.sharding import Mesh, PartitionSpec
 import mole_jax
+mole_jax.setup()  # the cache; the device count is this process's XLA_FLAGS
 from bench import stacked_models, median_time
 solver, rtol = sys.argv[2], float(sys.argv[3])
 sizes = [int(n) for n in sys.argv[4].split(",")]
@@ -567,6 +568,7 @@ import json, time, sys
 t0 = time.perf_counter()
 import jax, jax.numpy as jnp
 import mole_jax
+mole_jax.setup()  # as the command line does
 t1 = time.perf_counter()
 cfg = mole_jax.load_run(None)
 t2 = time.perf_counter()
@@ -621,6 +623,7 @@ import json, sys, time
 import numpy as np
 import jax, jax.numpy as jnp, equinox as eqx
 import mole_jax
+mole_jax.setup()
 ts = np.load(sys.argv[1]); ref = np.load(sys.argv[2]); solver = sys.argv[3]
 rtols = [float(r) for r in sys.argv[4].split(",")]
 repeats = int(sys.argv[5])
@@ -727,6 +730,7 @@ def _shared_reference():
 
 
 def main(argv=None) -> int:
+    mole_jax.setup()  # the compilation cache and CPU devices, as the command line has them
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="small and fast (CI smoke test)")
     parser.add_argument("--out", type=pathlib.Path, default=HERE / "results" / "results.json")

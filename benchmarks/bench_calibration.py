@@ -13,11 +13,13 @@ Variants (``--variants``): ``default`` (the study as shipped: Levenberg-Marquard
 profile likelihoods of the poorly determined parameters), ``lm`` (``profile = "none"``:
 the fit and its statistics alone), ``lbfgs`` and ``adam`` (``optimizer = ...``,
 ``profile = "none"``). For each: wall time, steps, final loss, converged, and the loss
-against the best any variant found, and the time to the fit itself (the wall time less
-the statistics and profiles after it, from ``fit.json``'s ``phase_wall_s``): the default
-output against the fit alone. ``--source DIR`` runs another checkout of mole_jax
-(e.g. an older commit, for before/after numbers on the same machine: ``git archive
-<commit> | tar -x -C DIR``); variants whose keys that checkout does not know are skipped.
+against the best any variant found, and two times: to the whole output (the process's
+wall time) and to ``fit.json`` with the fit and its statistics (when that file first
+appears: the command writes it before the profiles, then again with them; for a
+checkout that writes it once, the wall time less the profiles' ``phase_wall_s``).
+``--source DIR`` runs another checkout of mole_jax (e.g. an older commit, for
+before/after numbers on the same machine: ``git archive <commit> | tar -x -C DIR``);
+variants whose keys that checkout does not know are skipped.
 
 Writes ``benchmarks/results/calibration.json`` (or ``--out``), prints a markdown table,
 and writes the section ``calibration`` of ``RESULTS.md`` (between its markers) from
@@ -72,14 +74,26 @@ def run_cli(study: pathlib.Path, out: pathlib.Path, cache: pathlib.Path, source)
     code = f"import sys; {first}from mole_jax.cli import main; sys.exit(main())"
     cmd = [sys.executable, "-c", code, "calibrate", str(study), "--out", str(out), "--quiet"]
     t0 = time.perf_counter()
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    first = None
+    with tempfile.TemporaryFile("w+") as so, tempfile.TemporaryFile("w+") as se:
+        proc = subprocess.Popen(cmd, env=env, stdout=so, stderr=se, text=True)
+        # The time to the fit as a user sees it: when fit.json first appears (written
+        # with the fit and its statistics, before the profiles).
+        while proc.poll() is None:
+            if first is None and (out / "fit.json").is_file():
+                first = time.perf_counter() - t0
+            time.sleep(0.05)
+        wall = time.perf_counter() - t0
+        so.seek(0), se.seek(0)
+        done = subprocess.CompletedProcess(cmd, proc.returncode, so.read(), se.read())
     # 4: partial (the fit is written, an analysis of it failed: analysis_errors).
     if done.returncode not in (0, 4):
         return {"error": (done.stderr or done.stdout).strip().splitlines()[-1:], "wall_s": wall}
     doc = json.loads((out / "fit.json").read_text())
     return {
         "wall_s": wall,
+        # None: fit.json appeared only at the end (no profiles, or an older checkout).
+        "first_fit_json_s": first,
         "fit_wall_s": doc.get("wall_time_s"),
         # Within the process: to the fit (compiling included), then the rest.
         "phase_wall_s": doc.get("phase_wall_s"),
@@ -140,8 +154,8 @@ def main() -> None:
 def table(doc: dict) -> list[str]:
     """One run of the benchmark as a markdown table."""
     best = doc["best_loss"]
-    out = ["| variant | optimizer | cold wall [s] | cold to the fit [s] | warm wall [s] | "
-           "warm to the fit [s] | steps | final loss | loss / best | converged |",
+    out = ["| variant | optimizer | cold: all output [s] | cold: fit.json [s] | warm: all output "
+           "[s] | warm: fit.json [s] | steps | final loss | loss / best | converged |",
            "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in doc["results"]:
         c, w = r["cold"], r["warm"]
@@ -157,12 +171,16 @@ def table(doc: dict) -> list[str]:
 
 
 def _to_fit(run: dict) -> str:
-    """Seconds from the process's start to the fit: the wall time less what the process
-    spent after the fit (statistics, profiles), where the run reports its phases."""
+    """Seconds from the process's start to ``fit.json`` with the fit: when it first
+    appeared where it is written before the profiles; else the wall time less what the
+    process spent after the fit's statistics (the profiles and their writing)."""
+    if run.get("first_fit_json_s") is not None:
+        return f"{run['first_fit_json_s']:.1f}"
     phases = run.get("phase_wall_s")
     if not phases or "wall_s" not in run:
         return "n/a"
-    return f"{run['wall_s'] - phases['statistics'] - phases['profiles']:.1f}"
+    after = phases.get("profiles", 0.0) + phases.get("on_fit", 0.0)
+    return f"{run['wall_s'] - after:.1f}"
 
 
 def write_section() -> None:
@@ -183,7 +201,9 @@ def write_section() -> None:
         "`default` is the study as shipped (Levenberg-Marquardt, then the profile likelihoods "
         "of its poorly determined parameters, here two gains); `lm` is the fit and its "
         'statistics alone (`profile = "none"`); `lbfgs`, `adam` the other optimisers '
-        "(no profiles). Targets (issue 11): cold under 30 s, warm under 10 s.",
+        "(no profiles). All output: the process's wall time; fit.json: when `fit.json` with "
+        "the fit and its statistics first appeared (written before the profiles, then again "
+        "with them). Targets (issues 11, 21): the default cold under 30 s, warm under 10 s.",
         "",
     ]
     docs = [("now", json.loads(now.read_text()))]

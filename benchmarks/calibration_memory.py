@@ -51,6 +51,7 @@ def worker(checkpoints: int | None, n_times: int, repeats: int, fit_steps: int) 
     from mole_jax._calibrate import CHANNELS
     from mole_jax._calibrate._problem import loss_and_grad
 
+    mj.setup()  # the compilation cache, as the command line has it
     run = mj.load_run(None)  # Table 2
     ts = np.linspace(0.0, run.duration, n_times + 1)[1:]
     sol = mj.simulate(run.model, ts, run.solver)
@@ -94,8 +95,8 @@ def worker(checkpoints: int | None, n_times: int, repeats: int, fit_steps: int) 
     except Exception:  # noqa: BLE001 (not every backend/version reports it)
         pass
     t0 = time.perf_counter()
-    result = mj.calibrate(refs, list(TRUTH), optimizer="lbfgs", steps=fit_steps,
-                          checkpoints=checkpoints, progress=False, profile="none")  # fmt: skip
+    result = mj.calibrate(refs, list(TRUTH), solver=mj.LBFGS(steps=fit_steps),
+                          checkpoints=checkpoints, progress=False, profile=None)  # fmt: skip
     fit_s = time.perf_counter() - t0
     return {
         "checkpoints": checkpoints if checkpoints is not None else "default",

@@ -30,6 +30,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 
 
 def main(argv=None) -> int:
+    mole_jax.setup()  # the compilation cache and CPU devices, as the command line has them
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", default="64,256", help="batch sizes, comma-separated")
     parser.add_argument("--rtol", type=float, default=1e-4)

@@ -321,6 +321,7 @@ def write_section(path: pathlib.Path, text: str):
 
 
 def main(argv=None) -> int:
+    mj.setup()  # the compilation cache and CPU devices, as the command line has them
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="small and fast; no RESULTS.md")
     parser.add_argument("--out", type=pathlib.Path, default=None,

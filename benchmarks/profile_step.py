@@ -31,6 +31,7 @@ _CONTAINERS = ("while", "cond", "$", "Pjit", "Thunk", "Common", "end:", "call")
 
 
 def main(argv=None) -> int:
+    mole_jax.setup()  # the compilation cache and CPU devices, as the command line has them
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rtol", type=float, default=1e-2)
     parser.add_argument("--batch", type=int, default=1, help="vmap over this many members")

@@ -19,6 +19,7 @@ import mole_jax
 
 
 def main() -> None:
+    mole_jax.setup()  # the compilation cache and CPU devices, as the command line has them
     ap = argparse.ArgumentParser()
     ap.add_argument("--chunk", type=int, default=256)
     ap.add_argument("--num-save", type=int, default=201)

@@ -85,6 +85,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--case", nargs=2, metavar=("LOOP", "ORDER"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    import mole_jax
+
+    mole_jax.setup()  # one CPU device per core (MOLE_JAX_CPU_DEVICES=1 in the subprocess)
     if args.case:  # one case in this process (the one-device subprocess)
         row = _measure(args.members, args.num_save, args.repeat, *args.case)
         print(json.dumps(row))

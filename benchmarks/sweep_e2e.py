@@ -82,11 +82,12 @@ def _timing(out: pathlib.Path) -> dict:
 
 
 def import_time(runs: int = 5) -> float:
-    """Wall time of a process that only imports mole_jax (start, import, and the exit the
-    command line makes: `mole_jax.cli.entry`'s, without the interpreter's teardown): the
-    median of ``runs`` (one varies by +-0.2 s on the shared machine, which alone moves
-    the 10,000-member ratio by 3 %)."""
-    code = "import os, mole_jax; os._exit(0)"
+    """Wall time of a process that only imports mole_jax and sets it up as the command line
+    does (start, import, `mole_jax.setup`, and the exit the command line makes:
+    `mole_jax.cli.entry`'s, without the interpreter's teardown): the median of ``runs``
+    (one varies by +-0.2 s on the shared machine, which alone moves the 10,000-member
+    ratio by 3 %)."""
+    code = "import os, mole_jax; mole_jax.setup(); os._exit(0)"
     walls = []
     for _ in range(runs):
         start = time.perf_counter()
@@ -161,6 +162,9 @@ def main() -> None:
     ap.add_argument("--sizes", default="16,1024,10000")
     ap.add_argument("--out", type=pathlib.Path, default=HERE / "results" / "sweep_e2e.json")
     args = ap.parse_args()
+    import mole_jax
+
+    mole_jax.setup()  # the kernel's runs in this process: the command line's cache and devices
     sizes = [int(s) for s in args.sizes.split(",")]
     result = {"import_s": import_time(), "rows": []}
     lsoda_before = scipy_rate_fresh()

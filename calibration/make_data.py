@@ -90,6 +90,7 @@ def write_csv(data: dict, path: pathlib.Path) -> None:
 
 
 def main() -> None:
+    mj.setup()  # the compilation cache and CPU devices, as the command line has them
     rng = np.random.default_rng(SEED)
     (HERE / "data").mkdir(exist_ok=True)
     tracking = clean_run(HERE / "runs" / "tracking_truth.toml")

@@ -3,48 +3,45 @@
 The model is the 3-DOF rigid rod of "Predictive Model of a Mole-Type Burrowing Robot for
 Lunar Subsurface Exploration", as fixed by docs/model.md. Units are SI throughout.
 
-float64 is enabled on import (the Table 2 tracking system is stiff and its saved
-quantities span ten orders of magnitude); set ``MOLE_JAX_ENABLE_X64=0`` before importing
-to keep JAX's float32 default.
-
-Compiled programs are kept in JAX's persistent compilation cache, in
-``~/.cache/mole_jax/jax`` (``$XDG_CACHE_HOME`` is honoured), so that a second process
-skips compiling; ``MOLE_JAX_CACHE_DIR=/path`` moves it and ``MOLE_JAX_CACHE_DIR=0`` turns
-it off. For the solves to be cacheable, ``EQX_ON_ERROR=nan`` is set for the process
-unless already set (equinox's checks then give NaN, reported as a failed run, instead of
-calling back into Python); see `mole_jax._cache`.
+Importing mole_jax changes one thing in the process: it enables float64 (the Table 2
+tracking system is stiff and its saved quantities span ten orders of magnitude; JAX's x64
+flag must be on before the first model array is made, and a model can be built right
+after the import); set ``MOLE_JAX_ENABLE_X64=0`` before importing to keep JAX's float32
+default. Everything else the ``mole-jax`` command sets up for its speed (the persistent
+compilation cache, ``EQX_ON_ERROR=nan`` so that the solves can be cached, one XLA CPU
+device per core for sweeps) is the explicit call `setup`; see docs/process.md.
 """
 
-import importlib.metadata as _metadata
 import os as _os
 
 import jax as _jax
 
-from ._devices import configure_cpu_devices as _configure_cpu_devices
-
-# One XLA CPU device per usable core (sweeps shard over them): before JAX's backend starts.
-_configure_cpu_devices()
-
+# Before any model array exists (the only process-wide setting made on import; the rest
+# is `setup`, docs/process.md).
 if _os.environ.get("MOLE_JAX_ENABLE_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
-# Before any submodule imports equinox: the persistent compilation cache and
-# ``EQX_ON_ERROR=nan`` (see `mole_jax._cache`).
-from ._cache import configure as _configure_cache  # noqa: E402
-
-_configure_cache()
-
 from ._adjoint import InterpolatedAdjoint  # noqa: E402
+from ._cache import setup  # noqa: E402
 from ._calibrate import (  # noqa: E402
+    LBFGS,
+    NUTS,
+    Adam,
     CalibrationProblem,
     CalibrationResult,
+    LevenbergMarquardt,
+    MultiStart,
+    Posterior,
+    ProfileLikelihood,
     Reference,
+    Robust,
     Study,
     build_problem,
     calibrate,
     load_study,
     plot_fit,
     read_reference_csv,
+    sample_posterior,
 )
 from ._config import (  # noqa: E402
     KEYS,
@@ -85,7 +82,6 @@ from ._outputs import (  # noqa: E402
     scales,
 )
 from ._plan import DLS_LENGTH, Plan, PreparedPlan, dls_from_radius, radius_from_dls  # noqa: E402
-from ._plot import plot_sweep  # noqa: E402
 from ._progress import (  # noqa: E402
     AbstractProgressMeter,
     QuietProgressMeter,
@@ -131,11 +127,8 @@ from ._sweep import (  # noqa: E402
     prepare as prepare_sweep,
     sweep,
 )
-
-try:
-    __version__ = _metadata.version("mole_jax")
-except _metadata.PackageNotFoundError:  # a source tree that was never installed
-    __version__ = "0+unknown"
+from ._sweep._plots import plot_sweep  # noqa: E402
+from ._version import __version__ as __version__  # noqa: E402
 
 __all__ = [
     "AbstractProgressMeter",
@@ -150,6 +143,7 @@ __all__ = [
     "AbstractProfile",
     "AbstractProjection",
     "borehole_ratio",
+    "Adam",
     "build_problem",
     "calibrate",
     "CalibrationProblem",
@@ -169,19 +163,25 @@ __all__ = [
     "gravity_value",
     "InterpolatedAdjoint",
     "LayeredProfile",
+    "LBFGS",
+    "LevenbergMarquardt",
     "LinearProfile",
     "load_design",
     "load_run",
     "load_study",
     "load_sweep",
     "Model",
+    "MultiStart",
     "N_STATE",
+    "NUTS",
     "OpenLoop",
     "outputs",
     "P_THRESHOLD",
     "PaperProjection",
     "PDTracking",
     "Plan",
+    "Posterior",
+    "ProfileLikelihood",
     "plot_fit",
     "plot_sweep",
     "prepare_sweep",
@@ -190,11 +190,14 @@ __all__ = [
     "read_toml",
     "Reference",
     "Regolith",
+    "Robust",
     "Robot",
     "RunConfig",
     "save_times",
+    "sample_posterior",
     "Scales",
     "scales",
+    "setup",
     "simulate",
     "SimulationError",
     "Solution",

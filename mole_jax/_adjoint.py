@@ -73,14 +73,8 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from ._rosenbrock import (
-    _RODAS4P2,
-    AbstractRosenbrock,
-    DenseLU,
-    RosenbrockTableau,
-    SecondOrderBlocks,
-    _matvec,
-)
+from ._rosenbrock import AbstractRosenbrock, DenseLU, SecondOrderBlocks, _matvec
+from ._tableaus import _RODAS4P2, RosenbrockTableau
 
 #: Relative size (to the step) of the forward difference that stands in for the
 #: right-hand side's time derivative in each Rosenbrock step: small enough that its
@@ -201,8 +195,9 @@ def _core_bwd(residuals, grad_obj, perturbed, diff, field, args, nondiff):
     def f(t, y, theta):
         return f_all(t, y, eqx.combine(theta, constants))
 
-    grads = _backward(f, solver, max_steps, interp, theta, ts, ys, ct_ys, jumps, inside, ok,
-                      rtol, atol)  # fmt: skip
+    grads = _backward(
+        f, solver, max_steps, interp, theta, ts, ys, ct_ys, jumps, inside, ok, rtol, atol
+    )
     g_theta, g_y0, g_ts, g_jumps = (jnp.where(ok, g, jnp.nan) for g in grads)
     g_theta = ravel_pytree(theta)[1](g_theta)
     out = (g_theta, g_y0, g_ts, g_jumps)
@@ -240,17 +235,11 @@ def _inverse_factory(solver, n):
     return inverse
 
 
-def _backward(f, solver, max_steps, interp, theta, ts, ys, ct_ys, jumps, inside, ok, rtol,
-              atol):  # fmt: skip
+def _backward(f, solver, max_steps, interp, theta, ts, ys, ct_ys, jumps, inside, ok, rtol, atol):
     """``(dL/dtheta, dL/dy0, dL/dts, dL/djumps)`` by the adjoint equations (module
     docstring), ``theta`` the parameters of ``f`` (a pytree of float arrays)."""
-    dtype = ys.dtype
-    n = ys.shape[1]
-    n_save = ts.shape[0]
-    n_jump = jumps.shape[0]
-    n_theta = ravel_pytree(theta)[0].size
     tab = _tableau(solver)
-    inverse = _inverse_factory(solver, n)
+    inverse = _inverse_factory(solver, ys.shape[1])
     y_at = interp.evaluate
 
     # Scaled cotangents: the error control's atol is then relative to the largest one.
@@ -258,23 +247,30 @@ def _backward(f, solver, max_steps, interp, theta, ts, ys, ct_ys, jumps, inside,
     scale = jnp.where(jnp.isfinite(mag) & (mag > 0), mag, 1.0)
     ct = ct_ys / scale
 
-    # Breakpoints, latest first: the save times below t_N (add c_i), the jumps inside the
-    # run (record lambda), and t = 0. Jumps that are no jumps sort last, below 0.
-    marks = jnp.concatenate([ts[:-1], jnp.where(inside, jumps, -1.0), jnp.zeros((1,), dtype)])
-    save_of = jnp.concatenate([jnp.arange(n_save - 1), jnp.full(n_jump + 1, -1)]).astype(int)
-    jump_of = jnp.concatenate(
-        [jnp.full(n_save - 1, -1), jnp.arange(n_jump), jnp.full(1, -1)]
-    ).astype(int)
-    order = jnp.argsort(-marks, stable=True)
-    marks, save_of, jump_of = marks[order], save_of[order], jump_of[order]
-    n_marks = marks.shape[0]
-
     def step(t_top, h, lo, lam0, mu0):
         return _step(f, theta, y_at, inverse, tab, rtol, atol, t_top, h, lo, lam0, mu0)
 
-    eps = jnp.finfo(dtype).eps
-    t_end = ts[-1]
-    exponent = -1.0 / tab.error_order
+    breaks = _breakpoints(ts, jumps, inside)
+    t_end, n_theta, n_jump = ts[-1], ravel_pytree(theta)[0].size, jumps.shape[0]
+    lam, mu, lam_jumps, finished = _adjoint_loop(
+        step, breaks, ct, ok, t_end, n_theta, n_jump, -1.0 / tab.error_order, max_steps
+    )
+    g_theta = jnp.where(finished, mu * scale, jnp.nan)
+    g_y0 = jnp.where(finished, lam * scale, jnp.nan)
+
+    g_ts, g_jumps = _time_terms(f, theta, y_at, ts, ys, ct_ys, jumps, inside, lam_jumps)
+    g_jumps = jnp.where(finished, g_jumps * scale, jnp.nan)
+    return g_theta, g_y0, g_ts, g_jumps
+
+
+def _adjoint_loop(step, breaks, ct, ok, t_end, n_theta, n_jump, exponent, max_steps):
+    """The adjoint equations integrated from ``t_end`` down to 0 by ``step`` (`_step`),
+    adding each save time's scaled cotangent ``ct`` at its breakpoint (``breaks``,
+    `_breakpoints`) and recording lambda at each jump. Returns ``(lambda, mu, lambda at
+    the jumps, finished)``; a run that is not ``ok`` finishes at once."""
+    marks, save_of, jump_of = breaks
+    n_marks = marks.shape[0]
+    n, dtype = ct.shape[1], ct.dtype
     # A first step of 1e-5 of the run: the cotangent at t_N excites the stiff modes.
     h0 = 1e-5 * jnp.maximum(jnp.abs(t_end), 1.0)
 
@@ -313,14 +309,8 @@ def _backward(f, solver, max_steps, interp, theta, ts, ys, ct_ys, jumps, inside,
         lo = jnp.nextafter(target, jnp.asarray(jnp.inf, dtype))
         lam1, mu1, err = step(t, h_try, lo, lam, mu)
         accept = go & jnp.isfinite(err) & (err <= 1)
-        safe_err = jnp.where(jnp.isfinite(err) & (err > 0), err, jnp.where(err > 0, 1e10, 1e-10))
-        factor = 0.9 * safe_err**exponent
-        factor = jnp.where(accept, jnp.clip(factor, 1.0, 10.0), jnp.clip(factor, 0.2, 0.9))
         t_new = jnp.where(reach, target, t - h_try)
-        h_new = jnp.where(go, h_try * factor, h)
-        # Never let a step shrink to nothing (an error that no step meets): the loop's
-        # step budget then ends it, with NaN gradients.
-        h_new = jnp.maximum(h_new, 64 * eps * jnp.maximum(jnp.abs(t), 1.0))
+        h_new = _next_step(err, accept, go, h_try, h, t, exponent)
         h_first = jnp.where(accept & fresh, h_try, h_first)
         return (
             jnp.where(accept, t_new, t),
@@ -346,27 +336,52 @@ def _backward(f, solver, max_steps, interp, theta, ts, ys, ct_ys, jumps, inside,
         jnp.zeros((n_jump, n), dtype),
     )
     t, lam, mu, _, _, _, k, _, lam_jumps = jax.lax.while_loop(cond, body, init)
-    finished = done_at(k) & (t == 0) | ~ok
-    g_theta = jnp.where(finished, mu * scale, jnp.nan)
-    g_y0 = jnp.where(finished, lam * scale, jnp.nan)
+    return lam, mu, lam_jumps, done_at(k) & (t == 0) | ~ok
 
-    # Moving save times: c_i . f(t_i, y_i) (the left limit at a jump, by closed="right").
+
+def _breakpoints(ts, jumps, inside):
+    """The backward loop's breakpoints, latest first: the save times below t_N (add
+    c_i), the jumps inside the run (record lambda), and t = 0; with, for each, its save
+    time's and its jump's index (-1: none). Jumps that are no jumps sort last, below 0."""
+    n_save, n_jump = ts.shape[0], jumps.shape[0]
+    marks = jnp.concatenate([ts[:-1], jnp.where(inside, jumps, -1.0), jnp.zeros((1,), ts.dtype)])
+    save_of = jnp.concatenate([jnp.arange(n_save - 1), jnp.full(n_jump + 1, -1)]).astype(int)
+    jump_of = jnp.concatenate(
+        [jnp.full(n_save - 1, -1), jnp.arange(n_jump), jnp.full(1, -1)]
+    ).astype(int)
+    order = jnp.argsort(-marks, stable=True)
+    return marks[order], save_of[order], jump_of[order]
+
+
+def _next_step(err, accept, go, h_try, h, t, exponent):
+    """The backward loop's next step size after trying ``h_try`` with scaled error
+    ``err`` (grown after an accepted step, shrunk after a rejected one)."""
+    safe_err = jnp.where(jnp.isfinite(err) & (err > 0), err, jnp.where(err > 0, 1e10, 1e-10))
+    factor = 0.9 * safe_err**exponent
+    factor = jnp.where(accept, jnp.clip(factor, 1.0, 10.0), jnp.clip(factor, 0.2, 0.9))
+    h_new = jnp.where(go, h_try * factor, h)
+    # Never let a step shrink to nothing (an error that no step meets): the loop's step
+    # budget then ends it, with NaN gradients.
+    eps = jnp.finfo(h_new.dtype).eps
+    return jnp.maximum(h_new, 64 * eps * jnp.maximum(jnp.abs(t), 1.0))
+
+
+def _time_terms(f, theta, y_at, ts, ys, ct_ys, jumps, inside, lam_jumps):
+    """``(dL/dts, dL/djumps)``, the latter unscaled: for moving save times
+    ``c_i . f(t_i, y_i)`` (the left limit at a jump, by closed="right"); for each jump
+    inside the run, lambda there against the jump of ``f``."""
     fs = jax.vmap(lambda t, y: f(t, y, theta))(ts, ys)
     g_ts = jnp.sum(ct_ys * fs, axis=1)
+    if not jumps.shape[0]:
+        return g_ts, jnp.zeros_like(jumps)
 
-    if n_jump:
+    def jump_term(tau, lam_tau):
+        y = y_at(tau)
+        up = jnp.nextafter(tau, jnp.asarray(jnp.inf, tau.dtype))
+        return jnp.dot(lam_tau, f(tau, y, theta) - f(up, y, theta))
 
-        def jump_term(tau, lam_tau):
-            y = y_at(tau)
-            up = jnp.nextafter(tau, jnp.asarray(jnp.inf, dtype))
-            return jnp.dot(lam_tau, f(tau, y, theta) - f(up, y, theta))
-
-        safe_tau = jnp.where(inside, jumps, 0.5 * t_end)
-        g_jumps = jnp.where(inside, jax.vmap(jump_term)(safe_tau, lam_jumps) * scale, 0.0)
-        g_jumps = jnp.where(finished, g_jumps, jnp.nan)
-    else:
-        g_jumps = jnp.zeros_like(jumps)
-    return g_theta, g_y0, g_ts, g_jumps
+    safe_tau = jnp.where(inside, jumps, 0.5 * ts[-1])
+    return g_ts, jnp.where(inside, jax.vmap(jump_term)(safe_tau, lam_jumps), 0.0)
 
 
 def _step(f, theta, y_at, inverse, tab, rtol, atol, t_top, h, lo, lam0, mu0):
@@ -442,8 +457,9 @@ def _step(f, theta, y_at, inverse, tab, rtol, atol, t_top, h, lo, lam0, mu0):
     return lam1, mu1, err
 
 
-def interpolated_solve(field, prepared, y0, ts, jumps, inside, invalid, t_last, rtol, atol,
-                       solver, max_steps):  # fmt: skip
+def interpolated_solve(
+    field, prepared, y0, ts, jumps, inside, invalid, t_last, rtol, atol, solver, max_steps
+):
     """The forward solve of `mole_jax.solve` with `InterpolatedAdjoint` gradients.
 
     ``field(t, z, prepared, invalid, t_last)`` is the wrapped vector field; ``jumps`` the

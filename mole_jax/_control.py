@@ -89,16 +89,16 @@ class PDTracking(AbstractDriver):
     def __check_init__(self):
         if self.actuation not in ("independent", "lateral"):
             raise ValueError(
-                f"control.actuation must be 'independent' or 'lateral', got {self.actuation!r}"
+                f"PDTracking.actuation must be 'independent' or 'lateral', got {self.actuation!r}"
             )
         for name in ("kp", "kd"):
             value = getattr(self, name)
             if value.shape != (3,):
                 raise ValueError(
-                    f"control.{name} must be a list of 3 numbers, got shape {value.shape}"
+                    f"PDTracking.{name} must have 3 components, got shape {value.shape}"
                 )
             if is_concrete(value) and not bool(jnp.all(value >= 0)):
-                raise ValueError(f"control.{name} must be >= 0, got {value}")
+                raise ValueError(f"PDTracking.{name} must be >= 0, got {value}")
 
     def errors(self, t: Array, z: StateVector, closed: Closed = "left") -> tuple[Array, Array]:
         """Body-axis tracking errors ``e`` and ``edot``, each shape ``(3,)``."""

@@ -4,8 +4,9 @@ XLA's CPU backend shows one device however many cores the machine has, and a com
 placed on one device runs its while-loops on one thread: a sweep would use one core. JAX
 splits the CPU into ``N`` devices when told before its backend starts
 (``jax_num_cpu_devices``, or ``XLA_FLAGS=--xla_force_host_platform_device_count=N``), and
-`mole_jax.sweep` shards each chunk over ``jax.devices()``. So importing mole_jax asks for
-one CPU device per core this process may run on (``os.sched_getaffinity``), unless:
+`mole_jax.sweep` shards each chunk over ``jax.devices()``. So `mole_jax.setup` (which the
+``mole-jax`` command calls; importing mole_jax does not) asks for one CPU device per core
+this process may run on (``os.sched_getaffinity``), unless:
 
 - ``MOLE_JAX_CPU_DEVICES=N`` is set: ``N`` devices (``1`` keeps JAX's single device);
 - the user already chose (``XLA_FLAGS`` names the device count, or ``JAX_NUM_CPU_DEVICES``
@@ -49,16 +50,19 @@ def _requested() -> int | None:
     return n
 
 
-def configure_cpu_devices() -> int | None:
-    """Ask JAX for one CPU device per usable core (see the module docstring).
+def configure_cpu_devices(n: int | None = None) -> int | None:
+    """Ask JAX for ``n`` CPU devices, by default one per usable core (see the module
+    docstring; ``n`` wins over the environment).
 
-    Call before JAX's backend starts (mole_jax's ``__init__`` does, on import).
+    Call before JAX's backend starts (`mole_jax.setup` does). An explicit ``n`` that comes
+    too late is a warning.
     **Returns:** the device count asked for, or None if it left JAX's choice alone.
     """
     import jax
 
-    requested = _requested()
-    if requested is None:
+    explicit = n is not None
+    requested = n if explicit else _requested()
+    if not explicit and requested is None:
         user_chose = _XLA_FLAG in os.environ.get("XLA_FLAGS", "")
         user_chose = user_chose or getattr(jax.config, "jax_num_cpu_devices", -1) >= 0
         if user_chose:
@@ -67,6 +71,13 @@ def configure_cpu_devices() -> int | None:
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # the backend is already running: too late to change
+        if explicit and len(jax.devices("cpu")) != n:
+            warnings.warn(
+                f"setup: cpu_devices={n} comes too late: JAX has started with "
+                f"{len(jax.devices('cpu'))} CPU device(s); call mole_jax.setup() before "
+                "any JAX computation",
+                stacklevel=3,
+            )
         return None
     except (AttributeError, KeyError):  # a JAX without the option: its XLA flag
         flags = os.environ.get("XLA_FLAGS", "")

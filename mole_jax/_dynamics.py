@@ -24,6 +24,8 @@ STATE_NAMES = (
     "dissipation",  # J, energy taken by the numerical damping
 )
 N_STATE = len(STATE_NAMES)
+#: Where the incremental memory keeps the soil reaction ``(N_x, N_y, N_theta)`` in the state.
+_REACTION = tuple(STATE_NAMES.index(n) for n in ("Nx", "Ny", "Ntheta"))
 
 
 class Damping(eqx.Module):
@@ -51,7 +53,7 @@ class Damping(eqx.Module):
         for name in ("cx", "cy", "ctheta"):
             value = getattr(self, name)
             if is_concrete(value) and not bool(value >= 0):
-                raise ValueError(f"damping.{name} must be >= 0, got {value}")
+                raise ValueError(f"Damping.{name} must be >= 0, got {value}")
 
 
 class Model(eqx.Module):
@@ -84,7 +86,7 @@ class Model(eqx.Module):
     def soil_reaction(self, z: StateVector) -> tuple[Array, Array, Array]:
         """``(N_x, N_y, N_theta)`` in body axes (docs/model.md section 4), N and N m."""
         if self.regolith.memory == "incremental":
-            return z[6], z[7], z[8]
+            return tuple(z[i] for i in _REACTION)
         x, y, th = z[0], z[1], z[2]
         k1e, k2e = self.regolith.effective(x, th)
         # Deflection from the anchor at the start configuration r0 = 0, theta0 = 0.

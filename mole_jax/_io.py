@@ -10,6 +10,7 @@ it replaces only its namesakes in an existing folder and keeps everything else.
 
 import contextlib
 import datetime
+import errno
 import os
 import pathlib
 import shutil
@@ -20,7 +21,42 @@ from ._errors import ConfigError
 
 
 class OutputError(ConfigError):
-    """An output folder that cannot be used: the one-line message says why and what to do."""
+    """An output folder that cannot be used: the one-line message says why and what to do.
+    ``folder``: the output folder, where the message starts with it (`check_out_dir`,
+    `atomic_dir`); ``forcible``: it is refused only for not being empty, which
+    `check_out_dir`'s ``force`` allows (the command line says how to ask for it)."""
+
+    def __init__(self, message: str, *, folder=None, forcible: bool = False):
+        super().__init__(message)
+        self.folder = folder
+        self.forcible = forcible
+
+
+#: The errors of a file system that refuses a command's files, by errno: `unwritable`
+#: names them as the C library does (``os.strerror``), lower case.
+_REFUSALS = tuple(
+    getattr(errno, name)
+    for name in ("EROFS", "EACCES", "EPERM", "ENOSPC", "EDQUOT")
+    if hasattr(errno, name)
+)
+
+
+def unwritable(error: OSError) -> str | None:
+    """Why ``error`` refused a write, in words (``read-only file system``, ``permission
+    denied``, ``no space left on device``, ...), or None for an error of another kind."""
+    if error.errno not in _REFUSALS:
+        return None
+    return os.strerror(error.errno).lower()
+
+
+def _why_not_writable(folder: pathlib.Path) -> str:
+    """Why ``os.access`` finds ``folder`` unwritable: a read-only mount, or permissions."""
+    try:
+        if os.statvfs(folder).f_flag & os.ST_RDONLY:
+            return os.strerror(errno.EROFS).lower()
+    except (OSError, AttributeError):  # no statvfs (not POSIX): say what access(2) says
+        pass
+    return os.strerror(errno.EACCES).lower()
 
 
 def default_out_dir(command: str) -> pathlib.Path:
@@ -43,16 +79,16 @@ def check_out_dir(out: str | os.PathLike, *, force: bool = False) -> pathlib.Pat
     """
     out = pathlib.Path(out)
     if out.exists() and not out.is_dir():
-        raise OutputError(f"--out {out} is an existing file, not a folder; name a folder")
+        raise OutputError(f"{out} is an existing file, not a folder; name a folder", folder=out)
     if out.is_dir():
         entries = sorted(p.name for p in out.iterdir())
         if entries and not force:
             shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
             raise OutputError(
-                f"--out {out} is a folder that is not empty ({len(entries)} "
-                f"{'entry' if len(entries) == 1 else 'entries'}: {shown}); "
-                f"pass --force to write into it (only the files this command writes are "
-                f"replaced, the others are kept), or name a new folder"
+                f"{out} is a folder that is not empty ({len(entries)} "
+                f"{'entry' if len(entries) == 1 else 'entries'}: {shown})",
+                folder=out,
+                forcible=True,
             )
         # The staging folder is made beside ``out``, so its parent must be writable too.
         folders = [out, out.absolute().parent]
@@ -61,11 +97,12 @@ def check_out_dir(out: str | os.PathLike, *, force: bool = False) -> pathlib.Pat
         while not parent.exists():
             parent = parent.parent
         if not parent.is_dir():
-            raise OutputError(f"--out {out}: {parent} is a file, not a folder")
+            raise OutputError(f"{out}: {parent} is a file, not a folder", folder=out)
         folders = [parent]
     for folder in folders:
         if not os.access(folder, os.W_OK | os.X_OK):
-            raise OutputError(f"--out {out}: cannot write into {folder} (permission denied)")
+            why = _why_not_writable(folder)
+            raise OutputError(f"{out}: cannot write into {folder} ({why})", folder=out)
     return out
 
 
@@ -116,12 +153,15 @@ def atomic_dir(out: str | os.PathLike) -> Iterator[pathlib.Path]:
                 if not out.exists():
                     raise
         if not out.is_dir():  # made meanwhile, as a file
-            raise OutputError(f"--out {out} is an existing file, not a folder; nothing was written")
+            raise OutputError(
+                f"{out} is an existing file, not a folder; nothing was written", folder=out
+            )
         bad = list(_conflicts(stage, out))
         if bad:
             raise OutputError(
-                f"--out {out}: would replace {bad[0]} (a folder with a file or a file with a "
-                f"folder); move it away or name another folder; nothing was written"
+                f"{out}: would replace {bad[0]} (a folder with a file or a file with a "
+                f"folder); move it away or name another folder; nothing was written",
+                folder=out,
             )
         _merge(stage, out)
     finally:

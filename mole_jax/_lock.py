@@ -95,8 +95,13 @@ class OutputLock:
     ``took_over``: None, or a sentence saying whose lock file this one replaced: one a
     process left without releasing it (killed, or crashed)."""
 
-    def __init__(self, fd: int | None, file: pathlib.Path, made: list[pathlib.Path],
-                 took_over: str | None = None):  # fmt: skip
+    def __init__(
+        self,
+        fd: int | None,
+        file: pathlib.Path,
+        made: list[pathlib.Path],
+        took_over: str | None = None,
+    ):
         self._fd = fd
         self.file = file
         self._made = made

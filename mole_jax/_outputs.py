@@ -28,6 +28,13 @@ EXTRA_COLUMNS = (
     "Nx", "Ny", "Ntheta", "dissipation", "k1e", "k2e",
 )  # fmt: skip
 
+#: The columns of `TRAJECTORY_COLUMNS` and `EXTRA_COLUMNS` that only a tracking run has
+#: (NaN in an open-loop run: there is no plan to compare with).
+TRACKING_ONLY_COLUMNS = (
+    "x_ref", "y_ref", "theta_ref", "e_axial", "e_lateral", "e_theta", "tracking_error",
+    "s_ref", "s_nearest", "Rc_over_R",
+)  # fmt: skip
+
 UNITS = {
     "t": "s", "x": "m", "y": "m", "theta": "rad", "vx": "m/s", "vy": "m/s",
     "omega": "rad/s", "x_ref": "m", "y_ref": "m", "theta_ref": "rad", "P": "N",
@@ -53,17 +60,28 @@ def borehole_ratio(model: Model, theta: Array, theta_path: Array) -> Array:
 
 def _point_outputs(model: Model, t: Array, z: Array) -> dict[str, Array]:
     robot = model.robot
-    x, y, th, vx, vy, om = (z[i] for i in range(6))
+    out = {name: z[i] for i, name in enumerate(STATE_NAMES)}
+    x, y, th, vx, vy, om = (out[n] for n in ("x", "y", "theta", "vx", "vy", "omega"))
     p, f, m_act = model.driver.forces(t, z, robot)
     vbx, vby = rotate_to_body(th, vx, vy)
     nx, ny, nth = model.soil_reaction(z)
     k1e, k2e = model.regolith.effective(x, th)
     f_m = m_act / robot.lateral_arm
-    out = {name: z[i] for i, name in enumerate(STATE_NAMES)}
     out.update(
-        t=t, P=p, F=f, M=m_act, F_M=f_m, F_over_P=_ratio(f, p), FM_over_P=_ratio(f_m, p),
-        power=p * vbx + f * vby + m_act * om, Nx=nx, Ny=ny, Ntheta=nth, k1e=k1e, k2e=k2e,
-    )  # fmt: skip
+        t=t,
+        P=p,
+        F=f,
+        M=m_act,
+        F_M=f_m,
+        F_over_P=_ratio(f, p),
+        FM_over_P=_ratio(f_m, p),
+        power=p * vbx + f * vby + m_act * om,
+        Nx=nx,
+        Ny=ny,
+        Ntheta=nth,
+        k1e=k1e,
+        k2e=k2e,
+    )
     driver = model.driver
     if isinstance(driver, PDTracking):
         plan = driver.plan
@@ -71,15 +89,20 @@ def _point_outputs(model: Model, t: Array, z: Array) -> dict[str, Array]:
         e, _ = driver.errors(t, z)
         s_star, _, th_star = plan.nearest(x, y)
         out.update(
-            x_ref=q_d[0], y_ref=q_d[1], theta_ref=q_d[2], e_axial=e[0], e_lateral=e[1],
-            e_theta=e[2], tracking_error=jnp.hypot(q_d[0] - x, q_d[1] - y),
-            s_ref=plan.arc_length(t), s_nearest=s_star,
+            x_ref=q_d[0],
+            y_ref=q_d[1],
+            theta_ref=q_d[2],
+            e_axial=e[0],
+            e_lateral=e[1],
+            e_theta=e[2],
+            tracking_error=jnp.hypot(q_d[0] - x, q_d[1] - y),
+            s_ref=plan.arc_length(t),
+            s_nearest=s_star,
             Rc_over_R=borehole_ratio(model, th, th_star),
-        )  # fmt: skip
+        )
     else:
         nan = jnp.full_like(x, jnp.nan)
-        for name in ("x_ref", "y_ref", "theta_ref", "e_axial", "e_lateral", "e_theta",
-                     "tracking_error", "s_ref", "s_nearest", "Rc_over_R"):  # fmt: skip
+        for name in TRACKING_ONLY_COLUMNS:
             out[name] = nan
     return out
 
@@ -123,7 +146,13 @@ def scales(model: Model) -> Scales:
     t1 = 2 * jnp.pi * jnp.sqrt(robot.mass / k1)
     t2 = 2 * jnp.pi * jnp.sqrt(robot.mass / k2)
     return Scales(
-        k1=k1, k2=k2, g_r=g_r, t1=t1, t2=t2, t_r=jnp.sqrt(robot.inertia / g_r),
-        v1=robot.length / t1, v2=robot.length / t2,
+        k1=k1,
+        k2=k2,
+        g_r=g_r,
+        t1=t1,
+        t2=t2,
+        t_r=jnp.sqrt(robot.inertia / g_r),
+        v1=robot.length / t1,
+        v2=robot.length / t2,
         friction_stiffness=model.friction_stiffness,
-    )  # fmt: skip
+    )

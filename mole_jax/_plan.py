@@ -48,11 +48,11 @@ class Plan(eqx.Module):
 
     def __check_init__(self):
         if self.lengths.ndim != 1 or self.lengths.shape != self.curvatures.shape:
-            raise ValueError("plan: lengths and curvatures must be 1-D of equal length")
+            raise ValueError("Plan: lengths and curvatures must be 1-D of equal length")
         if is_concrete(self.lengths) and not bool(jnp.all(self.lengths >= 0)):
-            raise ValueError(f"plan segment lengths must be >= 0, got {self.lengths}")
+            raise ValueError(f"Plan.lengths must be >= 0, got {self.lengths}")
         if is_concrete(self.speed) and not bool(self.speed > 0):
-            raise ValueError(f"plan.speed must be > 0, got {self.speed}")
+            raise ValueError(f"Plan.speed must be > 0, got {self.speed}")
 
     @classmethod
     def dogleg(
@@ -86,14 +86,14 @@ class Plan(eqx.Module):
         tangent = jnp.maximum((total - kickoff - arc_depth) / jnp.cos(angle), 0.0)
         if all(is_concrete(v) for v in (kickoff, radius, angle, total)):
             if not bool(kickoff >= 0):
-                raise ValueError(f"plan.kickoff_depth must be >= 0, got {kickoff}")
+                raise ValueError(f"Plan.dogleg: kickoff_depth must be >= 0, got {kickoff}")
             if not bool(radius > 0):
-                raise ValueError(f"plan.radius must be > 0, got {radius}")
+                raise ValueError(f"Plan.dogleg: radius must be > 0, got {radius}")
             if not bool(jnp.abs(angle) < jnp.pi / 2):
-                raise ValueError("plan.angle_deg must lie in (-90, 90) degrees")
+                raise ValueError("Plan.dogleg: angle_deg must lie in (-90, 90) degrees")
             if not bool(total > kickoff):
                 raise ValueError(
-                    f"plan.total_depth ({total}) must be below plan.kickoff_depth ({kickoff})"
+                    f"Plan.dogleg: total_depth ({total}) must be below kickoff_depth ({kickoff})"
                 )
         lengths = jnp.stack([kickoff, radius * jnp.abs(angle), tangent])
         # A traced radius <= 0 makes the arc's curvature NaN, which the solve reports as

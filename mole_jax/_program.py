@@ -1,10 +1,10 @@
-"""Programs compiled once per structure, traced once per machine.
+"""Programs compiled once per structure, traced once per cache.
 
-JAX's persistent compilation cache (`_cache`) spares a new process XLA's compilation,
-but not JAX's tracing and lowering, which for a solve differentiated in forward mode is
-5-15 s of Python on the 2-core reference machine (the calibration's Jacobian of two
-references: about 10 s to trace against 0.1 s to run). `Program` wraps a pure function so
-that:
+JAX's persistent compilation cache (`_cache`, set up by `mole_jax.setup`) spares a new
+process XLA's compilation, but not JAX's tracing and lowering, which for a solve
+differentiated in forward mode is seconds of Python, far longer than the program takes to
+run (``benchmarks/RESULTS.md``, "Numbers behind the source").
+`Program` wraps a pure function so that:
 
 - it is compiled once per **structure**: the tree structure, shapes and dtypes of its
   array arguments and the values of everything else (static fields of equinox modules,
@@ -14,8 +14,9 @@ that:
   ``{"xla_backend_optimization_level": 1}``: for the calibration's Jacobian this halves
   XLA's compile time at no measurable cost in run time, see
   ``benchmarks/bench_calibration.py``);
-- where the persistent cache is on, the traced program is **exported**
-  (``jax.export``, StableHLO) into ``<cache>/exported/`` under a key that covers the
+- where the persistent cache is on (``jax_compilation_cache_dir``: `mole_jax.setup`, or
+  the user's own JAX cache), the traced program is **exported** (``jax.export``,
+  StableHLO) into ``<cache>/exported/`` under a key that covers the
   function, the structure, mole_jax's source files, the versions of jax, jaxlib,
   diffrax, equinox and lineax, and the JAX settings that change tracing (x64, dtype
   promotion, ``EQX_ON_ERROR``). A later process with the same key deserialises it instead
@@ -25,8 +26,8 @@ that:
   share the directory. Deleting it is always safe.
 
 **Executables.** Loading an export still costs its lowering (parsing the exported
-module, wrapping it in a new one, hashing that for XLA's cache: 0.45 s of the 0.8 s a
-warm 10,000-member sweep spent loading its chunk program on the 2-core machine). So where
+module, wrapping it in a new one, hashing that for XLA's cache: most of what a warm sweep
+spends loading its chunk program). So where
 XLA compiled a program afresh in this process, `compile_cached` also keeps the compiled
 executable itself (``jax.experimental.serialize_executable``) in ``<cache>/executables/``,
 under the export's key plus what the executable is built for (jaxlib, the backend's
@@ -45,10 +46,9 @@ Structures compile concurrently when called from several threads (the calibratio
 each group of references in its own thread), but **tracing is serialised** (`_TRACING`):
 tracing is Python and holds the interpreter lock anyway, while XLA's compilation releases
 it. Interleaved, two traces both finish late and only then compile; one after the other,
-the first compiles while the second traces. Measured on the 2-core machine, cold, for the
-joint calibration study's two structures (traces 7.5 s and 4.2 s, compiles 11.5 s and
-5.3 s): 30 s interleaved under one lock, about 20 s serialised tracing with concurrent
-compiles.
+the first compiles while the second traces, which for the joint calibration study's two
+structures takes about two thirds of the interleaved time (``benchmarks/RESULTS.md``,
+"Numbers behind the source").
 """
 
 import functools
@@ -65,6 +65,8 @@ from typing import Any
 
 import equinox as eqx
 import jax
+
+from ._cache import eqx_on_error
 
 _PACKAGES = ("jax", "jaxlib", "diffrax", "equinox", "lineax")
 #: Held while tracing and lowering (not while XLA compiles): see the module docstring.
@@ -88,8 +90,8 @@ _ENVIRONMENT_LOCK = threading.Lock()
 def _environment_key() -> str:
     """What, besides the program's own structure, decides what tracing produces (computed
     once per process: a caller while another thread computes it waits for that result).
-    Reading and hashing mole_jax's sources is 0.2 s on the 2-core machine, so a sweep
-    starts it in a thread while its members are validated (`prefetch_keys`)."""
+    Reading and hashing mole_jax's sources takes a noticeable part of a sweep's start, so
+    a sweep starts it in a thread while its members are validated (`prefetch_keys`)."""
     with _ENVIRONMENT_LOCK:
         return _environment_key_uncached()
 
@@ -115,7 +117,7 @@ def _environment_key_uncached() -> str:
     settings = (
         f"x64={jax.config.jax_enable_x64}",
         f"promotion={jax.config.jax_numpy_dtype_promotion}",
-        f"eqx_on_error={os.environ.get('EQX_ON_ERROR', '')}",
+        f"eqx_on_error={eqx_on_error()}",
         f"backend={jax.default_backend()}",
         f"devices={jax.device_count()}",
     )
@@ -152,8 +154,14 @@ def _machine_key(devices) -> str:
     """What a compiled executable depends on beyond its program: see the module
     docstring."""
     client = devices[0].client
-    return "|".join([client.platform, client.platform_version, _cpu_key(),
-                     repr([(d.platform, d.id) for d in devices])])  # fmt: skip
+    return "|".join(
+        [
+            client.platform,
+            client.platform_version,
+            _cpu_key(),
+            repr([(d.platform, d.id) for d in devices]),
+        ]
+    )
 
 
 def _key(description: list[str], specs) -> str:
@@ -241,9 +249,13 @@ class Program:
             repr(jax.tree.flatten(static_tree)),
         ]
         executable, source = compile_cached(
-            jax.jit(flat), specs, self.name, description, jax.devices()[:1],
+            jax.jit(flat),
+            specs,
+            self.name,
+            description,
+            jax.devices()[:1],
             self.compiler_options,
-        )  # fmt: skip
+        )
         self.compilations += 1
         self.loaded += source != "traced"
         self.executables += source == "executable"
@@ -275,8 +287,9 @@ def exported(jitted, specs, name: str, description: list[str]):
     return found, False
 
 
-def compile_cached(jitted, specs, name: str, description: list[str], devices,
-                   compiler_options: dict | None = None):  # fmt: skip
+def compile_cached(
+    jitted, specs, name: str, description: list[str], devices, compiler_options: dict | None = None
+):
     """``jitted`` compiled for ``specs`` (as `exported`) on ``devices`` (those of the
     specs' shardings, in order), by the cheapest way the cache allows: the executable an
     earlier process kept, else the export lowered and compiled (XLA's compile served by
@@ -287,8 +300,10 @@ def compile_cached(jitted, specs, name: str, description: list[str], devices,
     folder = _executable_dir()
     path = None
     if folder is not None:
-        key = _key([*description, repr(sorted((compiler_options or {}).items())),
-                    _machine_key(devices)], specs)  # fmt: skip
+        key = _key(
+            [*description, repr(sorted((compiler_options or {}).items())), _machine_key(devices)],
+            specs,
+        )
         path = folder / f"{name}-{key}.xlaexec"
         if path.exists():
             try:
@@ -296,9 +311,12 @@ def compile_cached(jitted, specs, name: str, description: list[str], devices,
 
                 payload, in_tree, out_tree = pickle.loads(path.read_bytes())
                 compiled = serialize_executable.deserialize_and_load(
-                    payload, in_tree, out_tree, backend=devices[0].client,
+                    payload,
+                    in_tree,
+                    out_tree,
+                    backend=devices[0].client,
                     execution_devices=devices,
-                )  # fmt: skip
+                )
                 return compiled, "executable"
             except Exception:  # noqa: BLE001 (damaged, or not for this jaxlib: compile)
                 pass

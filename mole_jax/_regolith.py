@@ -43,8 +43,8 @@ class ConstantProfile(AbstractProfile):
     k2: Array = eqx.field(converter=as_float, default=5.0)
 
     def __check_init__(self):
-        _check_nonnegative("soil.k1", self.k1)
-        _check_nonnegative("soil.k2", self.k2)
+        _check_nonnegative("TabulatedProfile.k1", self.k1)
+        _check_nonnegative("TabulatedProfile.k2", self.k2)
 
     def stiffness(self, x):
         ones = jnp.ones_like(x)
@@ -78,17 +78,17 @@ class LayeredProfile(AbstractProfile):
     def __check_init__(self):
         d = self.interfaces
         if d.ndim != 1 or self.k1.ndim != 1 or self.k2.ndim != 1:
-            raise ValueError("soil.interfaces, soil.k1 and soil.k2 must be lists")
+            raise ValueError("LayeredProfile: interfaces, k1 and k2 must be 1-D arrays")
         if self.k1.shape[0] != d.shape[0] + 1 or self.k2.shape[0] != d.shape[0] + 1:
             raise ValueError(
-                f"soil.k1 and soil.k2 need one value per layer: {d.shape[0] + 1} for "
+                f"LayeredProfile: k1 and k2 need one value per layer: {d.shape[0] + 1} for "
                 f"{d.shape[0]} interfaces, got {self.k1.shape[0]} and {self.k2.shape[0]}"
             )
         if is_concrete(d) and d.shape[0] > 1 and not bool(jnp.all(jnp.diff(d) > 0)):
-            raise ValueError(f"soil.interfaces must be strictly increasing, got {d}")
-        _check_nonnegative("soil.k1", self.k1)
-        _check_nonnegative("soil.k2", self.k2)
-        _check_nonnegative("soil.transition_width", self.transition_width)
+            raise ValueError(f"LayeredProfile.interfaces must be strictly increasing, got {d}")
+        _check_nonnegative("LayeredProfile.k1", self.k1)
+        _check_nonnegative("LayeredProfile.k2", self.k2)
+        _check_nonnegative("LayeredProfile.transition_width", self.transition_width)
 
     def _profile(self, values: Array, x: Array) -> Array:
         w = self.transition_width
@@ -147,18 +147,20 @@ class TabulatedProfile(AbstractProfile):
 
     def __check_init__(self):
         if not (self.depth.ndim == self.k1.ndim == self.k2.ndim == 1):
-            raise ValueError("soil.depth, soil.k1 and soil.k2 must be lists")
+            raise ValueError("TabulatedProfile: depth, k1 and k2 must be 1-D arrays")
         if not (self.depth.shape == self.k1.shape == self.k2.shape):
             raise ValueError(
-                "soil.depth, soil.k1 and soil.k2 must have the same length, got "
+                "TabulatedProfile: depth, k1 and k2 must have the same length, got "
                 f"{self.depth.shape[0]}, {self.k1.shape[0]}, {self.k2.shape[0]}"
             )
         if self.depth.shape[0] < 2:
-            raise ValueError("soil.depth needs at least 2 points")
+            raise ValueError("TabulatedProfile.depth needs at least 2 points")
         if is_concrete(self.depth) and not bool(jnp.all(jnp.diff(self.depth) > 0)):
-            raise ValueError(f"soil.depth must be strictly increasing, got {self.depth}")
-        _check_nonnegative("soil.k1", self.k1)
-        _check_nonnegative("soil.k2", self.k2)
+            raise ValueError(
+                f"TabulatedProfile.depth must be strictly increasing, got {self.depth}"
+            )
+        _check_nonnegative("TabulatedProfile.k1", self.k1)
+        _check_nonnegative("TabulatedProfile.k2", self.k2)
 
     def stiffness(self, x):
         return jnp.interp(x, self.depth, self.k1), jnp.interp(x, self.depth, self.k2)
@@ -243,10 +245,12 @@ class Regolith(eqx.Module):
 
     def __check_init__(self):
         if self.memory not in ("incremental", "total"):
-            raise ValueError(f"soil.memory must be 'incremental' or 'total', got {self.memory!r}")
-        _check_nonnegative("soil.friction", self.friction)
-        _check_nonnegative("soil.density", self.density)
-        _check_nonnegative("gravity", self.gravity)
+            raise ValueError(
+                f"Regolith.memory must be 'incremental' or 'total', got {self.memory!r}"
+            )
+        _check_nonnegative("Regolith.friction", self.friction)
+        _check_nonnegative("Regolith.density", self.density)
+        _check_nonnegative("Regolith.gravity", self.gravity)
 
     def friction_stiffness(self, radius: Array, length: Array) -> Array:
         """``k_f = mu rho g pi R L_B``, N/m: Eq. 9's friction ``f = k_f s_x``."""

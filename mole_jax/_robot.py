@@ -35,7 +35,7 @@ class Robot(eqx.Module):
         for name in ("mass", "length", "diameter", "lateral_arm", "a_over_b"):
             value = getattr(self, name)
             if is_concrete(value) and not bool(jnp.all(value > 0)):
-                raise ValueError(f"robot.{name} must be > 0, got {value}")
+                raise ValueError(f"Robot.{name} must be > 0, got {value}")
 
     @property
     def radius(self) -> Array:

@@ -5,6 +5,7 @@ import dataclasses
 import json
 import pathlib
 import time
+import warnings
 
 import numpy as np
 
@@ -22,11 +23,6 @@ class RunResult:
     solution: Solution
     outputs: dict[str, np.ndarray]
     summary: dict
-
-
-def _finite_max(a: np.ndarray) -> float | None:
-    a = a[np.isfinite(a)]
-    return float(np.max(a)) if a.size else None
 
 
 #: What each entry of `metrics` means, with its unit (``summary.json``'s
@@ -67,28 +63,68 @@ METRIC_UNITS = {
 }  # fmt: skip
 
 
+#: The metrics a run may lack (None in ``summary.json``, NaN in a sweep): the borehole
+#: ratio and tracking error of an open-loop run, a maximum with no finite value.
+OPTIONAL_METRICS = frozenset(
+    ("max_Rc_over_R", "mean_Rc_over_R", "max_F_over_P", "max_FM_over_P", "rms_error",
+     "max_error", "max_F", "max_M")
+)  # fmt: skip
+
+
+def batch_metrics(columns: dict[str, np.ndarray], xp=np) -> dict[str, np.ndarray]:
+    """The headline figures (`METRIC_DEFINITIONS`) of a block of runs at once, from their
+    output columns: each ``(k, num_save)`` -> each metric ``(k,)``, SI, NaN where
+    undefined. The one definition of the metrics: a sweep's per-member summaries, one
+    run's `metrics` (a block of one) and a design's exact metrics (``xp=jax.numpy``,
+    traced and differentiated, `mole_jax._design._metrics`) are all this function's
+    reductions along the last axis. ``xp``: the array module, NumPy or ``jax.numpy``."""
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: open-loop runs
+        err = columns["tracking_error"]
+        has_plan = xp.any(xp.isfinite(err), axis=-1)
+
+        def finite_max(a):
+            fin = xp.isfinite(a)
+            m = xp.max(xp.where(fin, a, -xp.inf), axis=-1)
+            return xp.where(xp.any(fin, axis=-1), m, xp.nan)
+
+        def planned(a):
+            return xp.where(has_plan, a, xp.nan)
+
+        theta = columns["theta"][:, -1]
+        return {
+            "final_x": columns["x"][:, -1].astype(float),
+            "final_y": columns["y"][:, -1].astype(float),
+            "final_theta": theta.astype(float),
+            "final_theta_deg": xp.rad2deg(theta).astype(float),
+            "max_Rc_over_R": finite_max(columns["Rc_over_R"]),
+            "mean_Rc_over_R": planned(xp.nanmean(columns["Rc_over_R"], axis=-1)),
+            "max_F_over_P": finite_max(xp.abs(columns["F_over_P"])),
+            "max_FM_over_P": finite_max(xp.abs(columns["FM_over_P"])),
+            "rms_error": planned(xp.sqrt(xp.mean(err**2, axis=-1))),
+            "max_error": planned(xp.max(err, axis=-1)),
+            "max_P": xp.max(columns["P"], axis=-1),
+            "max_F": finite_max(xp.abs(columns["F"])),
+            "max_M": finite_max(xp.abs(columns["M"])),
+            "work": columns["work"][:, -1].astype(float),
+            "dissipation": columns["dissipation"][:, -1].astype(float),
+        }
+
+
+#: The output columns `batch_metrics` reads.
+METRIC_COLUMNS = ("x", "y", "theta", "Rc_over_R", "F_over_P", "FM_over_P", "tracking_error",
+                  "P", "F", "M", "work", "dissipation")  # fmt: skip
+
+
 def metrics(o: dict[str, np.ndarray]) -> dict[str, float | None]:
-    """Headline figures of one run, from its outputs (SI; None where undefined); each is
-    defined in `METRIC_DEFINITIONS`."""
-    err = o["tracking_error"]
-    has_plan = bool(np.any(np.isfinite(err)))
-    return {
-        "final_x": float(o["x"][-1]),
-        "final_y": float(o["y"][-1]),
-        "final_theta": float(o["theta"][-1]),
-        "final_theta_deg": float(np.rad2deg(o["theta"][-1])),
-        "max_Rc_over_R": _finite_max(o["Rc_over_R"]),
-        "mean_Rc_over_R": float(np.nanmean(o["Rc_over_R"])) if has_plan else None,
-        "max_F_over_P": _finite_max(np.abs(o["F_over_P"])),
-        "max_FM_over_P": _finite_max(np.abs(o["FM_over_P"])),
-        "rms_error": float(np.sqrt(np.mean(err**2))) if has_plan else None,
-        "max_error": float(np.max(err)) if has_plan else None,
-        "max_P": float(np.max(o["P"])),
-        "max_F": _finite_max(np.abs(o["F"])),
-        "max_M": _finite_max(np.abs(o["M"])),
-        "work": float(o["work"][-1]),
-        "dissipation": float(o["dissipation"][-1]),
-    }
+    """Headline figures of one run, from its outputs (SI; None where undefined): its
+    `batch_metrics` as a block of one; each is defined in `METRIC_DEFINITIONS`."""
+    block = batch_metrics({c: np.asarray(o[c])[None] for c in METRIC_COLUMNS})
+    out = {}
+    for name, v in block.items():
+        v = float(v[0])
+        out[name] = None if name in OPTIONAL_METRICS and np.isnan(v) else v
+    return out
 
 
 def plan_warnings(config: RunConfig) -> list[str]:
@@ -113,7 +149,7 @@ def run(config: RunConfig, *, progress: AbstractProgressMeter | None = None) -> 
         out = {k: np.asarray(v) for k, v in outputs(config.model, solution).items()}
     wall = time.perf_counter() - start
     sc = scales(config.model)
-    from . import __version__
+    from ._version import __version__
 
     summary = {
         "mole_jax_version": __version__,
@@ -135,7 +171,7 @@ def run(config: RunConfig, *, progress: AbstractProgressMeter | None = None) -> 
         "scales": {
             k: float(getattr(sc, k))
             for k in ("k1", "k2", "g_r", "t1", "t2", "t_r", "v1", "v2", "friction_stiffness")
-        },  # fmt: skip
+        },
         "metrics": metrics(out),
         "metric_definitions": METRIC_DEFINITIONS,
         "warnings": plan_warnings(config),
@@ -166,7 +202,8 @@ def write_run(result: RunResult, out: pathlib.Path) -> None:
     mode = "PD tracking" if result.config.tracking else "open loop"
     gravity = result.config.resolved["gravity"]
     plot_run(
-        result.outputs, out / "trajectory.png",
+        result.outputs,
+        out / "trajectory.png",
         title=f"{result.config.name}: {mode}, gravity {gravity}",
         tracking=result.config.tracking,
-    )  # fmt: skip
+    )

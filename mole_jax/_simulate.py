@@ -168,80 +168,77 @@ def _solve(
     max_steps: int,
 ) -> Solution:
     """Traceable core: integrate from t = 0 and save at ``ts``."""
-    t1 = ts[-1]
     prepared = model.prepare()
     invalid = _input_error(model)
-    jumps = model.driver.jump_times()
-    t_last = t1
-    if jumps is not None:
-        # A jump within rounding of t1 is the run's end, not a jump: a run that lasts
-        # as long as its plan (t1 computed on the host, the plan's end in the trace)
-        # often ends an ulp or two past the plan's end. The last segment is (start, end]
-        # (`Plan.state`, closed="right"), so the final stages must see it, not the plan
-        # at rest: evaluated an ulp past the end, a last step ending on t1 sees the rate
-        # jump, is rejected, and the solver creeps up to t1 in ever shorter steps (122
-        # steps instead of 54 at rtol 1e-4 for a Table 2 member), or, where the step is
-        # accepted, it carries an O(h) error in the final state.
-        at_end = jnp.abs(jumps - t1) <= _END_ULPS * jnp.finfo(ts.dtype).eps * jnp.abs(t1)
-        # Where the run ends is a discrete choice, as the step controller's jumps are:
-        # no derivative flows through it.
-        t_last = jax.lax.stop_gradient(jnp.min(jnp.where(at_end, jnp.minimum(jumps, t1), t1)))
-
-    def vector_field(t, z, args):
-        del args
-        return _field(t, z, prepared, invalid, t_last)
-
-    term = diffrax.ODETerm(vector_field)
-    controller = diffrax.PIDController(rtol=rtol, atol=atol)
-    if jumps is not None:
-        # The solver steps to the float below each jump J and restarts from the float
-        # above it; the dynamics take the plan as (start, end] segments (`Plan.state`,
-        # closed="right"), so every stage of the step before J, even one that rounds onto
-        # J, sees the old segment and the step after it the new one. (Without this, a
-        # step that sees the jump is rejected and the solver creeps up to it in ~30
-        # shrinking steps.) A jump at or before t0, or at or after t1, is no jump here.
-        inside = (jumps > 0) & (jumps < t1) & ~at_end
-        jumps = jnp.where(inside, jumps, 2 * t1 + 1)
-        controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
+    jumps, inside, t_last = _jumps_and_end(model, ts)
     y0 = model.initial_state()
     if isinstance(adjoint, InterpolatedAdjoint):
-        ys, (result, num_steps, num_accepted, num_rejected) = interpolated_solve(
-            _field, prepared, y0, ts, jumps, None if jumps is None else inside, invalid,
-            t_last, rtol, atol, solver, max_steps,
-        )  # fmt: skip
-        return Solution(
-            ts=ts,
-            ys=ys,
-            result=jnp.where(invalid == 0, result_code(result), invalid),
-            finite=jnp.all(jnp.isfinite(ys)),
-            num_steps=num_steps,
-            num_accepted_steps=num_accepted,
-            num_rejected_steps=num_rejected,
+        ys, (result, *steps) = interpolated_solve(
+            _field, prepared, y0, ts, jumps, inside, invalid, t_last, rtol, atol, solver, max_steps
         )
-    sol = diffrax.diffeqsolve(
-        term,
-        solver,
-        t0=jnp.zeros((), ts.dtype),
-        t1=ts[-1],
-        dt0=None,
-        y0=y0,
-        saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=controller,
-        adjoint=adjoint,
-        max_steps=max_steps,
-        throw=False,
-    )
-    ys = sol.ys
-    stats = sol.stats
+    else:
+
+        def vector_field(t, z, args):
+            del args
+            return _field(t, z, prepared, invalid, t_last)
+
+        controller = diffrax.PIDController(rtol=rtol, atol=atol)
+        if jumps is not None:
+            controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps)
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vector_field),
+            solver,
+            t0=jnp.zeros((), ts.dtype),
+            t1=ts[-1],
+            dt0=None,
+            y0=y0,
+            saveat=diffrax.SaveAt(ts=ts),
+            stepsize_controller=controller,
+            adjoint=adjoint,
+            max_steps=max_steps,
+            throw=False,
+        )
+        ys, result = sol.ys, sol.result
+        steps = [sol.stats[k] for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")]
     return Solution(
         ts=ts,
         ys=ys,
-        result=jnp.where(invalid == 0, result_code(sol.result), invalid),
+        result=jnp.where(invalid == 0, result_code(result), invalid),
         finite=jnp.all(jnp.isfinite(ys)),
-        num_steps=stats["num_steps"],
-        num_accepted_steps=stats["num_accepted_steps"],
-        num_rejected_steps=stats["num_rejected_steps"],
+        num_steps=steps[0],
+        num_accepted_steps=steps[1],
+        num_rejected_steps=steps[2],
     )
+
+
+def _jumps_and_end(model: Model, ts: Times):
+    """``(jumps, inside, t_last)``: the plan's jump times as the step controller takes
+    them (those that are no jumps moved past the run's end), which of them are inside the
+    run, and where the run ends for the dynamics; ``(None, None, t1)`` without jumps."""
+    t1 = ts[-1]
+    jumps = model.driver.jump_times()
+    if jumps is None:
+        return None, None, t1
+    # A jump within rounding of t1 is the run's end, not a jump: a run that lasts as long
+    # as its plan (t1 computed on the host, the plan's end in the trace) often ends an ulp
+    # or two past the plan's end. The last segment is (start, end] (`Plan.state`,
+    # closed="right"), so the final stages must see it, not the plan at rest: evaluated an
+    # ulp past the end, a last step ending on t1 sees the rate jump, is rejected, and the
+    # solver creeps up to t1 in ever shorter steps (twice as many steps at rtol 1e-4 for a
+    # Table 2 member), or, where the step is accepted, it carries an O(h) error in the
+    # final state.
+    at_end = jnp.abs(jumps - t1) <= _END_ULPS * jnp.finfo(ts.dtype).eps * jnp.abs(t1)
+    # Where the run ends is a discrete choice, as the step controller's jumps are: no
+    # derivative flows through it.
+    t_last = jax.lax.stop_gradient(jnp.min(jnp.where(at_end, jnp.minimum(jumps, t1), t1)))
+    # The solver steps to the float below each jump J and restarts from the float above
+    # it; the dynamics take the plan as (start, end] segments (`Plan.state`,
+    # closed="right"), so every stage of the step before J, even one that rounds onto J,
+    # sees the old segment and the step after it the new one. (Without this, a step that
+    # sees the jump is rejected and the solver creeps up to it in many shrinking steps.) A
+    # jump at or before t0, or at or after t1, is no jump here.
+    inside = (jumps > 0) & (jumps < t1) & ~at_end
+    return jnp.where(inside, jumps, 2 * t1 + 1), inside, t_last
 
 
 def _field(t, z, prepared: Model, invalid: Array, t_last: Array):
@@ -249,8 +246,8 @@ def _field(t, z, prepared: Model, invalid: Array, t_last: Array):
     to the run's end ``t_last`` and zero for a run whose inputs failed a check."""
     # A stage time t0 + c h with c = 1 can round one ulp past t1: its value is clamped,
     # but its derivative is t's own. (jnp.minimum would pass half of it at a tie
-    # t == t_last, and none past it: the last step's dependence on the run's end,
-    # hence every gradient through save times that move with a parameter, was wrong.)
+    # t == t_last, and none past it: the last step's dependence on the run's end, hence
+    # every gradient through save times that move with a parameter, would be wrong.)
     dz = prepared.vector_field(t - jax.lax.stop_gradient(jnp.maximum(t - t_last, 0)), z)
     # A run with invalid input is not integrated: with dz = 0 it takes a few steps,
     # not its (maybe NaN or unbounded) dynamics' step budget; its code says why.
@@ -274,7 +271,7 @@ def _input_error(model: Model) -> Array:
 
 
 # jax.jit rather than eqx.filter_jit: a Model's leaves are all arrays and its structure is
-# static, and at ~1 ms a run the ~0.3 ms of filtering per call was measurable.
+# static, and filtering the arguments at every call is a sizeable share of a short run.
 _solve_jit = jax.jit(_solve, static_argnames=("solver", "adjoint", "max_steps"))
 
 
@@ -283,10 +280,11 @@ def solve(model: Model, ts: Times, config: SolverConfig = SolverConfig()) -> Sol
     (sweeps, calibration). Solver failures (step budget, non-finite state) do not raise:
     check ``solution.ok`` (invalid traced inputs included: `INPUT_ERRORS`). The library
     checks inside diffrax and lineax (saved times in range, non-finite linear solves)
-    give NaN, hence ``finite`` false, under ``EQX_ON_ERROR=nan``, which mole_jax sets
-    unless the user chose otherwise (`mole_jax._cache`); under ``EQX_ON_ERROR=raise``
-    they raise equinox's ``EquinoxRuntimeError`` instead, so callers probing arbitrary
-    parameter values (line searches) should catch it, as `mole_jax.calibrate` does."""
+    give NaN, hence ``finite`` false, under ``EQX_ON_ERROR=nan``, which `mole_jax.setup`
+    (and the command line) sets unless the user chose otherwise; under equinox's default,
+    ``EQX_ON_ERROR=raise``, they raise equinox's ``EquinoxRuntimeError`` instead, so
+    callers probing arbitrary parameter values (line searches) should catch it, as
+    `mole_jax.calibrate` does."""
     dtype = ts.dtype
     return _solve(
         model,
@@ -323,7 +321,7 @@ def simulate(
     """
     dtype = model.robot.mass.dtype
     # Checked on the host (NumPy): device round trips here would cost as much as a
-    # loosely-toleranced run itself (~2 ms measured).
+    # loosely-toleranced run itself.
     ts_host = np.asarray(ts, dtype=dtype)
     if ts_host.ndim != 1 or ts_host.shape[0] < 1:
         raise ValueError("ts must be a non-empty 1-D array of save times")
@@ -338,16 +336,30 @@ def simulate(
         adjoint=config.adjoint,
         max_steps=config.max_steps,
     )
-    # One device-to-host transfer for both flags (each costs ~0.1 ms on its own).
+    # One device-to-host transfer for both flags (each transfer has a fixed cost).
     result, finite = jax.device_get((sol.result, sol.finite))
     if throw and is_input_error(int(result)):
         raise SimulationError(f"{name}: {result_message(int(result))}")
     if throw and not (int(result) == 0 and bool(finite)):
         raise SimulationError(
-            f"{name}: solver failed after {int(sol.num_steps)} steps: {sol.message()} "
+            f"{name}: solver failed after {int(sol.num_steps)} steps{_reached(sol, ts_host)}: "
+            f"{sol.message()} "
             f"(max_steps = {config.max_steps}, rtol = {config.rtol}, atol = {config.atol})"
         )
     return sol
+
+
+def _reached(sol: Solution, ts: np.ndarray) -> str:
+    """How far a failed solve got, by its saved states at the requested times ``ts`` (s):
+    the solve stopped (or its state blew up) between the last finite one and the next."""
+    ts, ys = np.asarray(ts, dtype=float), np.asarray(sol.ys, dtype=float)
+    finite = np.flatnonzero(np.all(np.isfinite(ys), axis=-1))
+    if finite.size == 0:
+        return " (no finite saved state)"
+    last = int(finite[-1])
+    if last + 1 >= ts.size:
+        return ""
+    return f" (t = {ts[last]:.4g} s reached, {ts[last + 1]:.4g} s not, of {ts[-1]:.4g} s)"
 
 
 def save_times(duration: float, interval: float) -> np.ndarray:

@@ -1,4 +1,8 @@
-"""Strict test settings, as diffrax's: float64 and strict dtype promotion."""
+"""Strict test settings, as diffrax's: float64 and strict dtype promotion; and the process
+set up as the ``mole-jax`` command sets up its own (`mole_jax.setup`: the persistent
+compilation cache in the user's cache folder, so that a second run of the suite compiles
+little, ``EQX_ON_ERROR=nan``, one CPU device per core), which importing mole_jax does not
+do."""
 
 import pathlib
 
@@ -8,7 +12,9 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
-import mole_jax  # noqa: E402,F401  (after the config: the package must work under it)
+import mole_jax  # noqa: E402  (after the config: the package must work under it)
+
+mole_jax.setup()
 
 
 def _shared_reference():
@@ -35,3 +41,13 @@ def shared_reference_dir():
     if found is None:
         pytest.skip("shared/reference is not beside this checkout; using the shipped copy")
     return found
+
+
+def pytest_collection_modifyitems(config, items):
+    """The quick tier (``-m "not slow"``) leaves out what compiles or runs long: a module
+    marks its tests ``slow`` (``pytestmark``, or one by one), or names the fixtures that do
+    in ``SLOW_FIXTURES``, and every test using one of them is marked here."""
+    for item in items:
+        slow = getattr(item.module, "SLOW_FIXTURES", ())
+        if set(slow) & set(item.fixturenames):
+            item.add_marker(pytest.mark.slow)

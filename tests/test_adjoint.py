@@ -15,6 +15,9 @@ import pytest
 
 import mole_jax as mj
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 FD_STEP = 1e-4
 
 

@@ -11,6 +11,9 @@ import scipy.optimize
 
 import mole_jax as mj
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 N_SAVE = 201  # one shape for every open-loop run here: compiled once
 
 

@@ -16,6 +16,9 @@ sys.path.insert(0, str(BENCH))
 
 import scipy_reference as sr  # noqa: E402
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 
 def test_scipy_reference_jacobian_matches_finite_differences():
     model = sr.Table2()

@@ -1,11 +1,12 @@
 """The persistent compilation cache: a second process loads the solve instead of compiling
-it, ``MOLE_JAX_CACHE_DIR=0`` writes nothing, a user's own JAX cache and ``EQX_ON_ERROR``
-are respected, and the default solve has no host callback (which would make it
-uncacheable).
+it (a script that calls `mole_jax.setup`, and the ``mole-jax`` command, which calls it
+itself), ``MOLE_JAX_CACHE_DIR=0`` writes nothing, a user's own JAX cache and
+``EQX_ON_ERROR`` are respected, the solve has no host callback once set up (which would
+make it uncacheable) even though mole_jax imported equinox before `mole_jax.setup` ran,
+and importing mole_jax alone leaves the solve uncached (docs/process.md).
 
-Each test runs real subprocesses (the cache is set up when mole_jax is imported); cache
-hits are read from JAX's compiler log, not from timings. One tiny open-loop run: ~3 s of
-import and compile per process.
+Each test runs real subprocesses; cache hits are read from JAX's compiler log, not from
+timings. One tiny open-loop run: ~3 s of import and compile per process.
 """
 
 import json
@@ -18,10 +19,14 @@ import pytest
 
 from mole_jax import _cache
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 # Prints what the test checks as one JSON line: the cache directory in use, the
 # persistent-cache hits JAX logged, the solve's host callbacks and EQX_ON_ERROR.
 SCRIPT = r"""
 import json, logging, os, re, sys
+
 
 hits = []
 
@@ -41,8 +46,11 @@ import jax
 import numpy as np
 
 import mole_jax as mj
-from mole_jax import _simulate
+from mole_jax import _cache, _simulate
 
+assert "equinox" in sys.modules  # imported by mole_jax: setup must still take effect
+if "--no-setup" not in sys.argv:
+    mj.setup()
 run = mj.load_run({"drive": {"thrust": 1.0, "duration": 1.0}, "solver": {"rtol": 1e-4}})
 ts = np.linspace(0.0, run.duration, 5)
 callbacks = None
@@ -60,6 +68,7 @@ print(json.dumps({
     "hits": hits,
     "callbacks": callbacks,
     "eqx_on_error": os.environ.get("EQX_ON_ERROR"),
+    "eqx_mode": _cache.eqx_on_error(),
 }))
 """
 
@@ -90,7 +99,7 @@ def test_second_process_loads_the_solve_from_the_cache(tmp_path):
     cache = tmp_path / "cache"
     first = _run(tmp_path, "--lower", "--simulate", MOLE_JAX_CACHE_DIR=str(cache))
     assert first["dir"] == str(cache)
-    assert first["eqx_on_error"] == "nan"
+    assert first["eqx_on_error"] == first["eqx_mode"] == "nan"
     # The default solve calls nothing on the host: JAX would refuse to cache it.
     assert first["callbacks"] == 0
     assert "jit__solve" not in first["hits"]
@@ -107,6 +116,71 @@ def test_second_process_loads_the_solve_from_the_cache(tmp_path):
     # access time its eviction reads.
     assert (cache / ".lockfile").is_file()
     assert all((cache / name.replace("-cache", "-atime")).is_file() for name in _entries(cache))
+
+
+def test_import_alone_leaves_the_solve_uncached(tmp_path):
+    """Without `mole_jax.setup` the process keeps JAX's and equinox's defaults: no cache
+    (nothing written, even with ``MOLE_JAX_CACHE_DIR`` set) and equinox's host callbacks
+    in the solve."""
+    cache = tmp_path / "cache"
+    alone = _run(tmp_path, "--no-setup", "--lower", "--simulate", MOLE_JAX_CACHE_DIR=str(cache))
+    assert alone["dir"] is None and alone["hits"] == []
+    assert alone["eqx_on_error"] is None and alone["eqx_mode"] == "raise"
+    assert alone["callbacks"] > 0
+    assert not cache.exists() and not (tmp_path / "xdg").exists()
+
+
+# `mole-jax simulate` in a process that logs JAX's cache hits: the command sets the
+# cache up itself (the script calls no setup).
+CLI_SCRIPT = r"""
+import json, logging, sys
+
+hits = []
+
+
+class Hits(logging.Handler):
+    def emit(self, record):
+        text = record.getMessage()
+        if text.startswith("Persistent compilation cache hit for"):
+            hits.append(text.split("'")[1])
+
+
+log = logging.getLogger("jax._src.compiler")
+log.setLevel(logging.DEBUG)
+log.addHandler(Hits())
+
+from mole_jax.cli import main
+
+status = main(["simulate", sys.argv[1], "--out", sys.argv[2], "--quiet"])
+print(json.dumps({"status": status, "hits": hits}))
+"""
+
+
+def test_the_command_serves_a_solve_from_the_cache(tmp_path):
+    config = tmp_path / "quick.toml"
+    config.write_text("[drive]\nthrust = 1.0\nduration = 1.0\n[solver]\nrtol = 1e-4\n")
+    cache = tmp_path / "cache"
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("JAX_COMPILATION_CACHE", "EQX_ON_ERROR", "MOLE_JAX_CACHE"))
+    }
+    env.update(MOLE_JAX_CACHE_DIR=str(cache), XDG_CACHE_HOME=str(tmp_path / "xdg"))
+
+    def command(out):
+        proc = subprocess.run([sys.executable, "-c", CLI_SCRIPT, str(config), str(out)],
+                              env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    first = command(tmp_path / "one")
+    assert first["status"] == 0 and "jit__solve" not in first["hits"]
+    assert {n for n in _entries(cache) if n.startswith("jit__solve-")}
+    second = command(tmp_path / "two")
+    assert second["status"] == 0 and "jit__solve" in second["hits"]
+    one = json.loads((tmp_path / "one" / "summary.json").read_text())["metrics"]
+    two = json.loads((tmp_path / "two" / "summary.json").read_text())["metrics"]
+    assert one == two
 
 
 def test_jax_cache_is_locked(tmp_path):
@@ -133,7 +207,7 @@ def test_opt_out_and_user_settings_are_respected(tmp_path):
     it is correct but uncacheable); a cache the user set for JAX is left as it is."""
     off = _run(tmp_path, "--lower", "--simulate", MOLE_JAX_CACHE_DIR="0", EQX_ON_ERROR="raise")
     assert off["dir"] is None and off["hits"] == []
-    assert off["eqx_on_error"] == "raise" and off["callbacks"] > 0
+    assert off["eqx_on_error"] == off["eqx_mode"] == "raise" and off["callbacks"] > 0
     assert not (tmp_path / "xdg").exists()
     mine = tmp_path / "mine"
     user = _run(tmp_path, JAX_COMPILATION_CACHE_DIR=str(mine), MOLE_JAX_CACHE_DIR="0")

@@ -9,14 +9,19 @@ import json
 import math
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import mole_jax as mj
 import mole_jax.cli
 from mole_jax import _calibrate as cal
-from mole_jax._calibrate import _problem, _transforms
+from mole_jax._calibrate import _loss, _problem, _transforms
 from mole_jax._progress import AbstractProgressMeter
+
+#: Tests using these fixtures (compiled fits and designs) are left out of the quick
+#: tier (tests/conftest.py).
+SLOW_FIXTURES = ("reference", "recovery", "lm_fit")
 
 PLAN = {"kickoff_depth": 0.3, "radius": 5.0, "angle_deg": 5.0, "total_depth": 1.0, "speed": 0.005}
 TRUTH = {"control.kp[0]": 1e3, "control.kd[0]": 100.0, "damping.cx": 10.0, "damping.ctheta": 100.0}
@@ -70,8 +75,8 @@ def traces_before():
 @pytest.fixture(scope="module")
 def recovery(reference, traces_before):
     return mj.calibrate(
-        [mj.Reference(START_CONFIG, reference)], FITTED, optimizer="lbfgs", steps=80,
-        progress=False, profile="none",
+        [mj.Reference(START_CONFIG, reference)], FITTED, solver=mj.LBFGS(steps=80),
+        progress=False, profile=None,
     )  # fmt: skip
 
 
@@ -111,7 +116,7 @@ def test_non_identifiable_combination_is_flagged(reference, recovery):
     r = mj.calibrate(
         [mj.Reference(TRUTH_CONFIG, reference)],
         ["soil.friction", "soil.density", "damping.cx", "damping.ctheta"],
-        optimizer="lbfgs", steps=3, progress=False,
+        solver=mj.LBFGS(steps=3), progress=False,
     )  # fmt: skip
     flagged = [w for w in r.warnings if "cannot determine the combination" in w]
     assert flagged, r.warnings
@@ -146,8 +151,8 @@ def test_gradient_matches_finite_differences(reference, recovery):
 
 def test_adam_descends_without_recompiling(reference, recovery):
     r = mj.calibrate(
-        [mj.Reference(START_CONFIG, reference)], FITTED, optimizer="adam", steps=15,
-        learning_rate=0.1, progress=False, profile="none",
+        [mj.Reference(START_CONFIG, reference)], FITTED,
+        solver=mj.Adam(steps=15, learning_rate=0.1), progress=False, profile=None,
     )  # fmt: skip
     assert r.steps == 15 and len(r.loss_history) == 16
     assert r.loss_history[-1] < 0.2 * r.loss_history[0]
@@ -175,9 +180,10 @@ class _RecordingMeter(AbstractProgressMeter):
 
 @pytest.mark.parametrize("optimizer", ["lm", "lbfgs"])
 def test_progress_meter_and_callback(reference, recovery, optimizer):
+    solver = mj.LevenbergMarquardt(steps=3) if optimizer == "lm" else mj.LBFGS(steps=3)
     refs = [mj.Reference(START_CONFIG, reference)]
     meter = _RecordingMeter()
-    mj.calibrate(refs, FITTED, steps=3, progress=meter, optimizer=optimizer, profile="none")
+    mj.calibrate(refs, FITTED, solver=solver, progress=meter, profile=None)
     kinds = [e[0] for e in meter.events]
     # Compiling, optimising (with a total), for L-BFGS the statistics' Jacobian, and the
     # statistics themselves: every phase has its line.
@@ -188,8 +194,8 @@ def test_progress_meter_and_callback(reference, recovery, optimizer):
     steps = [e for e in meter.events if e[0] == "step"]
     assert [e[1] for e in steps] == [1, 2, 3] and all(e[2].startswith("loss ") for e in steps)
     calls = []
-    r = mj.calibrate(refs, FITTED, steps=3, progress=lambda *a: calls.append(a),
-                     optimizer=optimizer, profile="none")  # fmt: skip
+    r = mj.calibrate(refs, FITTED, solver=solver, progress=lambda *a: calls.append(a),
+                     profile=None)  # fmt: skip
     assert [c[0] for c in calls] == [1, 2, 3] and [c[1] for c in calls] == r.loss_history[1:]
 
 
@@ -213,7 +219,7 @@ def test_compiles_once(recovery, traces_before):
 @pytest.fixture(scope="module")
 def lm_fit(reference, traces_before):
     return mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED, progress=False,
-                        profile="none")  # fmt: skip
+                        profile=None)  # fmt: skip
 
 
 def test_default_converges_to_the_best_loss(lm_fit, recovery):
@@ -245,14 +251,14 @@ def test_outlier_reported_and_robust_fit_ignores_it(reference, lm_fit):
     # One gross outlier (50 noise standard deviations in x at t_30).
     data = _with_outlier(reference)
     plain = mj.calibrate([mj.Reference(START_CONFIG, data)], FITTED, progress=False,
-                         profile="none")  # fmt: skip
+                         profile=None)  # fmt: skip
     top = plain.outliers[0]
     assert (top["channel"], top["t"]) == ("x", float(reference["t"][30])), plain.outliers[:3]
     assert abs(top["z"]) > 20 and any("outlier" in w for w in plain.warnings)
     # z is data minus model: +50 sd injected into the data.
     assert top["z"] > 0 and top["data_minus_model"] > 0
     robust = mj.calibrate([mj.Reference(START_CONFIG, data)], FITTED, progress=False,
-                          profile="none", robust=True)  # fmt: skip
+                          profile=None, robust=mj.Robust())  # fmt: skip
     assert robust.converged and robust.settings["loss"] == "huber"
     # The history runs through the least-squares fit and the refits: it starts at the
     # plain fit's start, and the steps count every round.
@@ -279,7 +285,7 @@ def test_missing_values_are_left_out(reference, lm_fit):
     assert r.mask.sum() == 6 * N_TIMES - 4 - 3 and np.all(np.isfinite(r.obs))
     assert any("missing values" in w and "P: 3" in w and "x: 1" in w for w in problem.warnings)
     fit = mj.calibrate([mj.Reference(START_CONFIG, data)], FITTED, progress=False,
-                       profile="none")  # fmt: skip
+                       profile=None)  # fmt: skip
     assert fit.converged and all(v is not None for v in fit.rms_after["ref0"].values())
     for j, err in enumerate(lm_fit.errors):
         assert abs(fit.values[j] - lm_fit.values[j]) < err
@@ -312,7 +318,7 @@ def test_forces_on_a_plan_jump_are_left_out(reference):
 
 def test_profile_of_a_well_determined_parameter_matches_gauss_newton(reference, lm_fit):
     r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED, progress=False,
-                     profile=["damping.ctheta"])  # fmt: skip
+                     profile=mj.ProfileLikelihood(["damping.ctheta"]))  # fmt: skip
     (pr,) = r.profiles
     assert pr["parameter"] == "damping.ctheta" and pr["bounded"]
     lo, hi = pr["interval_95"]
@@ -370,9 +376,11 @@ def test_transforms_round_trip(kind, lo, hi):
 
 def test_robust_losses_match_l2_for_small_residuals_and_grow_slower():
     r = np.array([1e-4, 0.05, 1.0, 10.0])
-    l2 = np.asarray(_problem.rho(r, "l2", 0.1))
-    huber = np.asarray(_problem.rho(r, "huber", 0.1))
-    cauchy = np.asarray(_problem.rho(r, "cauchy", 0.1))
+    l2, huber, cauchy = (_loss.rho(np, r, kind, 0.1) for kind in _loss.LOSSES)
+    # One definition serves the host (NumPy) and the traced loss (jax.numpy).
+    for kind in _loss.LOSSES:
+        traced = np.asarray(_loss.rho(jnp, jnp.asarray(r), kind, 0.1))
+        np.testing.assert_allclose(traced, _loss.rho(np, r, kind, 0.1), rtol=1e-14)
     np.testing.assert_allclose(huber[:2], l2[:2])
     np.testing.assert_allclose(cauchy[0], l2[0], rtol=1e-6)
     np.testing.assert_allclose(huber[2:], 2 * 0.1 * r[2:] - 0.01)
@@ -424,8 +432,16 @@ def test_load_study(study_dir):
     study = mj.load_study(path)
     assert isinstance(study, mj.Study) and study.path == path
     bounds = {"damping.cx": [1.0, math.inf]}
-    assert study.options == {"parameters": FITTED, "optimizer": "lbfgs", "steps": 3,
-                             "profile": "none", "bounds": bounds}  # fmt: skip
+    # The [fit] keys build the option objects; the others pass as they are.
+    assert study.options == {"parameters": FITTED, "solver": mj.LBFGS(steps=3),
+                             "profile": None, "bounds": bounds}  # fmt: skip
+    assert study.posterior == mj.NUTS()
+    # As before the objects: one start unless the study asks for more.
+    assert "multistart" not in mj.load_study(_study(study_dir, fit="seed = 3")).options
+    ms = mj.load_study(_study(study_dir, fit='optimizer = "lm"\nstarts = 4')).options
+    assert ms["multistart"] == mj.MultiStart(starts=4) and ms["solver"] == mj.LevenbergMarquardt(
+        steps=3
+    )
     (ref,) = study.references
     assert ref.config == study_dir / "run.toml" and ref.data == study_dir / "data.csv"
     with pytest.raises(mj.ConfigError, match=r"study.toml: unknown key fit.stepz \(did you"):
@@ -503,8 +519,8 @@ def test_nan_jacobian_at_the_fit_keeps_the_fit(reference, recovery, monkeypatch)
         return ev._replace(jac=jac, jac_log=jac_log)
 
     monkeypatch.setattr(_problem.CalibrationProblem, "evaluate", nan_row)
-    r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED, optimizer="lbfgs",
-                     steps=3, progress=False)  # fmt: skip
+    r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED,
+                     solver=mj.LBFGS(steps=3), progress=False)  # fmt: skip
     assert r.steps == 3 and r.loss_final < r.loss_initial
     assert set(r.parameters) == set(FITTED) and all(np.isfinite(r.values))
     assert set(r.analysis_errors) == {"statistics", "profiles"}
@@ -522,17 +538,18 @@ def test_failed_profile_is_marked_and_the_others_kept(reference, recovery, monke
     # sets up its grid: the SVD of the Gauss-Newton model's pseudo-inverse) costs that
     # profile only: the fit, the statistics and the other profile are returned, and the
     # failure is named with its reason.
-    start = cal._calibrate._conditional_start
+    start = cal._profile.conditional_start
 
     def failing(problem, h, q_fit, j, value):
         if problem.names[j] == "control.kp[0]":
             raise np.linalg.LinAlgError("SVD did not converge")
         return start(problem, h, q_fit, j, value)
 
-    monkeypatch.setattr(cal._calibrate, "_conditional_start", failing)
+    monkeypatch.setattr(cal._profile, "conditional_start", failing)
     profiled = ["control.kp[0]", "damping.ctheta"]
-    r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED, optimizer="lbfgs",
-                     steps=3, progress=False, profile=profiled)  # fmt: skip
+    r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED,
+                     solver=mj.LBFGS(steps=3), progress=False,
+                     profile=mj.ProfileLikelihood(profiled))  # fmt: skip
     assert [p["parameter"] for p in r.profiles] == ["damping.ctheta"]
     assert list(r.analysis_errors) == ["profile of control.kp[0]"]
     assert r.analysis_errors["profile of control.kp[0]"].startswith("LinAlgError: SVD did not")
@@ -585,3 +602,135 @@ def test_cli_bad_input_exit_2_writes_nothing(study_dir, reference, capsys):
         assert code == 2, (label, err)
         assert not out.exists(), label
         assert len(err.splitlines()) == 1 and "error" in err, (label, err)
+
+
+# --------------------------------------------------------------------------------------
+# The option objects
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: mj.LevenbergMarquardt(steps=-1), r"LevenbergMarquardt\.steps must be a non-neg"),
+        (lambda: mj.LBFGS(first_step=0.0), r"LBFGS\.first_step must be a positive number"),
+        (
+            lambda: mj.Adam(schedule="linear"),
+            r"Adam\.schedule must be one of 'cosine', 'exponential', 'constant'; got 'linear'",
+        ),
+        (lambda: mj.Adam(patience=0), r"Adam\.patience must be a positive integer, got 0"),
+        (lambda: mj.Robust(loss="l2"), r"Robust\.loss must be one of 'huber', 'cauchy'"),
+        (lambda: mj.Robust(scale=-0.1), r"Robust\.scale must be a positive number"),
+        (lambda: mj.MultiStart(starts=0), r"MultiStart\.starts must be a positive integer"),
+        (lambda: mj.MultiStart(spread=1.0), r"MultiStart\.spread must be a finite factor > 1"),
+        (
+            lambda: mj.ProfileLikelihood("some"),
+            r"ProfileLikelihood\.parameters must be one of 'poor', 'all'; got 'some'",
+        ),
+        (
+            lambda: mj.ProfileLikelihood(points=2),
+            r"ProfileLikelihood\.points must be an integer >= 3, got 2",
+        ),
+        (lambda: mj.NUTS(target_accept=1.0), r"NUTS\.target_accept must be a number in \(0, 1\)"),
+        (lambda: mj.NUTS(noise={"ref0": {"Q": 1.0}}), r"NUTS\.noise\.ref0\.Q is not a channel"),
+    ],
+)
+def test_option_objects_name_the_field_and_what_is_allowed(make, message):
+    with pytest.raises(mj.ConfigError, match=message):
+        make()
+
+
+def test_calibrate_refuses_strings_and_options_its_solver_cannot_take(reference):
+    refs = [mj.Reference(START_CONFIG, reference)]
+    with pytest.raises(mj.ConfigError, match=r"solver must be mj\.LevenbergMarquardt\(\.\.\.\) "
+                       r"\| mj\.Adam\(\.\.\.\) \| mj\.LBFGS\(\.\.\.\), got 'lm'"):  # fmt: skip
+        mj.calibrate(refs, FITTED, solver="lm")
+    with pytest.raises(mj.ConfigError, match=r"Robust\.scale None \(estimated by refits\) needs"):
+        mj.calibrate(refs, FITTED, solver=mj.Adam(), robust=mj.Robust())
+    with pytest.raises(mj.ConfigError, match=r"MultiStart\.starts > 1 needs solver"):
+        mj.calibrate(refs, FITTED, solver=mj.LBFGS(), multistart=mj.MultiStart(starts=2))
+
+
+@pytest.mark.parametrize(
+    "fit, message",
+    [
+        ("learning_rate = -1.0", r"fit\.learning_rate must be a positive number, got -1\.0"),
+        ('optimizer = "adam"\nschedule = "linear"', r"fit\.schedule must be one of 'cosine'"),
+        ("start_spread = 1.0\nstarts = 2", r"fit\.start_spread must be a finite factor > 1"),
+        ("profile_points = 2", r"fit\.profile_points must be an integer >= 3, got 2"),
+        ('loss = "huber"\nrobust_scale = 0', r"fit\.robust_scale must be a positive number"),
+        ('profile = "some"', r"fit\.profile must be one of 'poor', 'all'"),
+    ],
+)
+def test_study_errors_name_the_file_key(study_dir, fit, message):
+    with pytest.raises(mj.ConfigError, match=message):
+        mj.load_study(_study(study_dir, fit=fit))
+
+
+def test_study_posterior_errors_name_the_file_key(study_dir):
+    path = _study(study_dir, fit="[posterior]\nchains = 0")
+    with pytest.raises(mj.ConfigError, match=r"posterior\.chains must be a positive integer"):
+        mj.load_study(path)
+    path = _study(study_dir, fit="[posterior]\nnoise = { ref0 = { x = -1.0 } }")
+    with pytest.raises(mj.ConfigError, match=r"posterior\.noise\.ref0\.x must be a positive"):
+        mj.load_study(path)
+
+
+def test_study_and_objects_give_the_same_fit(study_dir, lm_fit):
+    # The study file's keys and the option objects they stand for: the same fit, bit for
+    # bit (the same compiled program as lm_fit's).
+    fit = 'optimizer = "lm"\nsteps = 4\nloss = "huber"\nrobust_scale = 0.2\nftol = 1e-7'
+    study = mj.load_study(_study(study_dir, fit=fit))
+    assert study.options["solver"] == mj.LevenbergMarquardt(steps=4, ftol=1e-7)
+    assert study.options["robust"] == mj.Robust("huber", scale=0.2)
+    from_file = mj.calibrate(study.references, progress=False, **study.options)
+    refs = [mj.Reference(study_dir / "run.toml", study_dir / "data.csv")]
+    direct = mj.calibrate(refs, FITTED, solver=mj.LevenbergMarquardt(steps=4, ftol=1e-7),
+                          robust=mj.Robust("huber", scale=0.2), profile=None,
+                          progress=False)  # fmt: skip
+    np.testing.assert_array_equal(from_file.values, direct.values)
+    assert from_file.loss_history == direct.loss_history and direct.steps > 0
+    assert direct.settings["loss"] == "huber" and direct.settings["robust_scale"] == 0.2
+    same = {k: v for k, v in direct.settings.items() if k != "scales"}
+    assert {k: v for k, v in from_file.settings.items() if k != "scales"} == same
+
+
+def test_new_option_values_do_not_recompile(reference, lm_fit, recovery):
+    # Steps, tolerances, a robust scale or loss, the multi-start seed and spread, the
+    # profile grid, L-BFGS's first step: none is structure of a compiled program.
+    refs = [mj.Reference(START_CONFIG, reference)]
+    before = _traces()
+    for k in range(2):
+        mj.calibrate(refs, FITTED, solver=mj.LevenbergMarquardt(steps=2 + k, ftol=10.0**-(6 + k),
+                                                                patience=3 + k),
+                     robust=mj.Robust(("huber", "cauchy")[k], scale=0.1 * (k + 1)),
+                     profile=mj.ProfileLikelihood(["damping.ctheta"], points=5 + k,
+                                                  range=10.0 + k),
+                     progress=False)  # fmt: skip
+        mj.calibrate(refs, FITTED, solver=mj.LBFGS(steps=2, first_step=0.5 + k, gtol=1e-5),
+                     profile=None, progress=False)  # fmt: skip
+    assert _traces() == before
+
+
+def test_lbfgs_reaches_levenberg_marquardts_loss(lm_fit, recovery):
+    # L-BFGS (optax, whitened by the Gauss-Newton Hessian where it stalls) converges to
+    # within 0.1 % of Levenberg-Marquardt's loss, and says so after the Gauss-Newton check
+    # (a stall short of the minimum leaves a decrement above 0.1 %: not converged); its
+    # loss and gradient come from the Jacobian program the statistics use (the default
+    # `gradient = "forward"`), so its evaluations are that program's calls.
+    r = recovery
+    assert r.settings["optimizer"] == "lbfgs" and r.converged, (r.stop_reason, r.warnings)
+    assert r.loss_final <= lm_fit.loss_final * (1 + 1e-3), (r.loss_final, lm_fit.loss_final)
+    assert r.gauss_newton_decrement < 1e-3
+    assert not any("did not converge" in w or "Gauss-Newton step would" in w for w in r.warnings)
+
+
+def test_lbfgs_on_the_reverse_mode_gradient_converges(reference, lm_fit, recovery):
+    # `gradient="reverse"`: the loss and gradient of the reverse-mode program (compiled
+    # once in this file), the Jacobian only where the whitening is computed; the same
+    # minimum as Levenberg-Marquardt's.
+    r = mj.calibrate([mj.Reference(START_CONFIG, reference)], FITTED,
+                     solver=mj.LBFGS(steps=80, gradient="reverse"), progress=False,
+                     profile=None)  # fmt: skip
+    assert r.converged, (r.stop_reason, r.warnings)
+    assert r.loss_final <= lm_fit.loss_final * (1 + 1e-3), (r.loss_final, lm_fit.loss_final)

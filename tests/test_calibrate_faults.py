@@ -12,6 +12,7 @@ in ``tests/test_lm.py``, ``tests/test_calibrate.py`` and ``tests/test_posterior.
 import json
 
 import numpy as np
+from _runs import open_loop_run_toml
 
 import mole_jax as mj
 import mole_jax.cli
@@ -25,25 +26,6 @@ TRUTH = {
     "solver": {"method": "tsit5", "max_steps": MAX_STEPS},
 }
 
-_RUN_TOML = """\
-gravity = "moon"
-[soil]
-model = "constant"
-k1 = 10.0
-k2 = 5.0
-[damping]
-cx = 10.0
-cy = 10.0
-ctheta = 10.0
-[drive]
-thrust = 20.0
-lateral = 0.05
-torque = 0.02
-duration = 2.0
-[solver]
-method = "tsit5"
-max_steps = {max_steps}
-"""
 
 _STUDY = """\
 [fit]
@@ -64,7 +46,7 @@ def test_profile_grid_point_whose_solve_fails_is_marked_and_the_fit_kept(tmp_pat
     noisy = x + 0.005 * np.std(x) * np.random.default_rng(21).standard_normal(ts.size)
     np.savetxt(tmp_path / "push.csv", np.stack([ts, noisy], axis=1), delimiter=",",
                header="t,x", comments="")  # fmt: skip
-    (tmp_path / "run.toml").write_text(_RUN_TOML.format(max_steps=MAX_STEPS))
+    (tmp_path / "run.toml").write_text(open_loop_run_toml(MAX_STEPS))
     (tmp_path / "study.toml").write_text(_STUDY)
     out = tmp_path / "out"
     code = mj.cli.main(["calibrate", str(tmp_path / "study.toml"), "--out", str(out), "--quiet"])

@@ -30,6 +30,7 @@ def quick_config(tmp_path):
     return config
 
 
+@pytest.mark.slow
 def test_default_run_files(default_run, capsys):
     names = sorted(p.name for p in default_run.iterdir())
     assert names == ["summary.json", "trajectory.csv", "trajectory.png"]
@@ -74,6 +75,7 @@ def test_summary_defines_every_metric(default_run):
     assert s["warnings"] == []  # Table 2's plan holds its tangent to the total depth
 
 
+@pytest.mark.slow
 def test_open_loop_run_leaves_ref_columns_empty(tmp_path):
     config = tmp_path / "pen.toml"
     config.write_text('gravity = "earth"\n[drive]\nthrust_bar = 30.0\nduration = 20.0\n')
@@ -172,6 +174,19 @@ def test_out_non_empty_needs_force(tmp_path, capsys, quick_config, no_work, comm
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
 
 
+def test_the_library_names_the_folder_and_the_command_line_its_options(tmp_path):
+    """`check_out_dir` says what is wrong with the folder, in no command's terms; the
+    command line adds ``--out`` and, where it would help, ``--force`` (above)."""
+    from mole_jax._io import OutputError, check_out_dir
+
+    (tmp_path / "keep.txt").write_text("mine")
+    with pytest.raises(OutputError) as e:
+        check_out_dir(tmp_path)
+    assert str(e.value) == f"{tmp_path} is a folder that is not empty (1 entry: keep.txt)"
+    assert e.value.forcible and e.value.folder == tmp_path
+    assert check_out_dir(tmp_path, force=True) == tmp_path
+
+
 def test_failed_run_writes_nothing_into_existing_folder(tmp_path, capsys, monkeypatch):
     import mole_jax._run
 
@@ -192,6 +207,7 @@ def test_failed_run_writes_nothing_into_existing_folder(tmp_path, capsys, monkey
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "quick.toml"]
 
 
+@pytest.mark.slow
 def test_plan_overshoot_warning_on_stderr(tmp_path, capsys):
     # R_s = 300 m, 3 deg: the arc ends at 2 + 300 sin 3 deg = 17.7 m, below total_depth
     # 10 m. plan.duration = 1 s keeps the run short.
@@ -265,6 +281,7 @@ def sweeps():
     return one, many
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", [0, 1], ids=["1 member", "20 members"])
 def test_plot_sweep_writes_both_pngs(tmp_path, sweeps, which):
     ds = sweeps[which]
@@ -277,7 +294,8 @@ def test_plot_sweep_writes_both_pngs(tmp_path, sweeps, which):
 def test_many_curves_are_one_collection_broken_where_not_finite():
     """`plot_sweep` draws many members' curves as one collection a panel: each curve's
     finite runs, as a plotted line breaks at NaN (a lone finite point draws nothing)."""
-    from mole_jax._plot import _add_curves, pyplot
+    from mole_jax._plot import pyplot
+    from mole_jax._sweep._plots import _add_curves
 
     plt = pyplot()
     fig, ax = plt.subplots()
@@ -322,6 +340,7 @@ def test_plot_sweep_cli_example(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_console_entry_exits_at_once_with_its_output_and_status(tmp_path, capsys):
     """`mole_jax.cli.entry` (the console script, ``python -m mole_jax``) skips the
     interpreter's teardown: its piped output must still arrive whole (flushed first), its
@@ -364,3 +383,87 @@ def test_console_entry_exits_at_once_with_its_output_and_status(tmp_path, capsys
     waited = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert waited.returncode == 4, waited.stderr
     assert marker.read_text() == "done"
+
+
+@pytest.mark.parametrize("command", ["simulate", "sweep"])
+def test_a_bad_option_gets_the_commands_usage(capsys, command):
+    with pytest.raises(SystemExit) as e:
+        main([command, "--outt", "x"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"usage: mole-jax {command} ")
+    assert f"mole-jax {command}: error: unrecognized arguments: --outt" in err
+
+
+def test_a_read_only_file_system_is_named(tmp_path, capsys, monkeypatch, quick_config):
+    """EROFS is "read-only file system", not "permission denied": where the folder is
+    checked before any work (a read-only mount, as ``statvfs`` reports it), where its lock
+    is taken, and where its files are written (one line, exit 2, nothing written)."""
+    import errno
+    import os
+
+    import mole_jax._io
+    import mole_jax._run
+    import mole_jax.cli._output
+
+    out = tmp_path / "out"
+
+    class Mount:
+        f_flag = os.ST_RDONLY
+
+    with monkeypatch.context() as m:
+        m.setattr(mole_jax._io.os, "access", lambda *a, **k: False)
+        m.setattr(mole_jax._io.os, "statvfs", lambda path: Mount)
+        assert main(["simulate", str(quick_config), "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err == f"mole-jax simulate: error: --out {out}: cannot write into {tmp_path} " \
+            "(read-only file system)"  # fmt: skip
+        Mount.f_flag = 0  # a writable mount: the permissions refused it
+        assert main(["simulate", str(quick_config), "--out", str(out), "--quiet"]) == 2
+        assert capsys.readouterr().err.strip().endswith("(permission denied)")
+
+    def refused(*args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system", str(out))
+
+    with monkeypatch.context() as m:
+        m.setattr(mole_jax.cli._output, "hold", refused)
+        assert main(["simulate", str(quick_config), "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.endswith("(read-only file system)"), err
+
+    def write_refused(result, stage):
+        (stage / "trajectory.csv").write_text("half")
+        raise OSError(errno.EROFS, "Read-only file system", str(stage / "summary.json"))
+
+    monkeypatch.setattr(mole_jax._run, "write_run", write_refused)
+    assert main(["simulate", str(quick_config), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err == (f"mole-jax simulate: error: --out {out}: could not write its files "
+                   "(read-only file system); none of those staged were moved into it")  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["quick.toml"]
+
+
+def test_wall_time_covers_writing(tmp_path, capsys, monkeypatch, quick_config):
+    """The summary's and the console's wall time for the whole command include writing the
+    files (here made 1 s slower), beside the solver's own (solve and outputs)."""
+    import time
+
+    import mole_jax._run
+
+    write_run = mole_jax._run.write_run
+
+    def slow(result, stage):
+        write_run(result, stage)
+        time.sleep(1.0)
+
+    monkeypatch.setattr(mole_jax._run, "write_run", slow)
+    out = tmp_path / "out"
+    start = time.perf_counter()
+    assert main(["simulate", str(quick_config), "--out", str(out)]) == 0
+    whole = time.perf_counter() - start
+    s = json.loads((out / "summary.json").read_text())
+    command, solve = s["command_wall_time_s"], s["solver"]["wall_time_s"]
+    assert solve + 1.0 < command <= whole
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert f"{solve:.2f} s solving; {command:.2f} s wall in all" in line

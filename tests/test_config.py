@@ -108,6 +108,7 @@ def test_unreadable_and_malformed_files(tmp_path, capsys):
     assert "invalid TOML" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_failed_run_writes_nothing(tmp_path, capsys):
     config = tmp_path / "short.toml"
     config.write_text("[drive]\nthrust = 5.0\nduration = 10.0\n[solver]\nmax_steps = 3\n")
@@ -149,6 +150,7 @@ def test_arc_below_total_depth_is_a_warning():
     assert float(cfg.model.driver.plan.lengths[2]) == 0.0
 
 
+@pytest.mark.slow
 def test_help_explains_itself():
     result = subprocess.run(
         [sys.executable, "-m", "mole_jax", "simulate", "--help"],

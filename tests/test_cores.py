@@ -18,6 +18,9 @@ from mole_jax import _sweep
 from mole_jax._sweep._batch import ChunkRunner, lockstep_efficiency, loop_steps
 from mole_jax._sweep._order import expected_cost
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 BASE = {"drive": {"thrust": 5.0, "duration": 1.0}}
 NUM_SAVE = 5
 CHUNK = 4
@@ -119,7 +122,7 @@ def _devices_in_subprocess(**env_set) -> int:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
     env.pop("MOLE_JAX_CPU_DEVICES", None)
     env.update(env_set)
-    code = "import mole_jax, jax; print(len(jax.devices('cpu')))"
+    code = "import mole_jax, jax; mole_jax.setup(); print(len(jax.devices('cpu')))"
     proc = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
     )
@@ -127,6 +130,6 @@ def _devices_in_subprocess(**env_set) -> int:
     return int(proc.stdout.strip().splitlines()[-1])
 
 
-def test_one_cpu_device_per_core_by_default():
+def test_one_cpu_device_per_core_once_set_up():
     assert _devices_in_subprocess(JAX_PLATFORMS="cpu") == len(os.sched_getaffinity(0))
     assert _devices_in_subprocess(JAX_PLATFORMS="cpu", MOLE_JAX_CPU_DEVICES="1") == 1

@@ -23,6 +23,10 @@ from mole_jax._design._problem import DesignProblem
 from mole_jax._run import run
 from mole_jax.cli import main
 
+#: Tests using these fixtures (compiled fits and designs) are left out of the quick
+#: tier (tests/conftest.py).
+SLOW_FIXTURES = ("result",)
+
 BOUND = 0.05  # m
 NUM_SAVE = 101
 BASE = {
@@ -133,6 +137,7 @@ def test_starts_in_lockstep_equal_each_start_alone(result):
         assert lane.iterations == alone.iterations
 
 
+@pytest.mark.slow
 def test_scenarios_run_as_one_batch_equal_to_one_at_a_time(result):
     raw = _study()
     raw["design"]["scenarios"] = {"damping.cx": [1e4, 2e4]}
@@ -168,6 +173,23 @@ def test_smooth_max_is_an_upper_bound_within_tau_log_n():
     assert float(smooth_max(a, 1e-6, mask)) == pytest.approx(a[:100].max(), abs=1e-5)
 
 
+def test_pareto_arguments_are_refused_in_each_layers_terms(tmp_path, capsys):
+    """`pareto` names its own arguments; ``mole-jax design`` names its options."""
+    from mole_jax._design._pareto import ParetoArgumentError, pareto
+
+    study = study_from_dict(_study())
+    with pytest.raises(ParetoArgumentError, match=r"^pareto: metric = 'nope': unknown metric"):
+        pareto(study, "nope", 4)
+    with pytest.raises(ParetoArgumentError, match=r"^pareto: points = 1: must be at least 2$"):
+        pareto(study, "max_error", 1)
+    path = tmp_path / "study.toml"
+    path.write_text(_toml(_study()))
+    assert main(["design", str(path), "--pareto", "duration", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("--pareto duration: that is the objective; give a second metric"), err
+
+
+@pytest.mark.slow
 def test_pareto_front_trades_the_objective_against_the_metric(tmp_path):
     from mole_jax._design._pareto import pareto, write_pareto
 
@@ -183,6 +205,7 @@ def test_pareto_front_trades_the_objective_against_the_metric(tmp_path):
     assert (tmp_path / "pareto.csv").read_text().count("\n") == 5
 
 
+@pytest.mark.slow
 def test_cli_writes_the_design_and_survives_a_failing_figure(tmp_path, monkeypatch):
     import mole_jax._design._files as files
 
@@ -314,3 +337,13 @@ def test_a_variable_at_its_bound_has_the_bound_s_price(result):
     assert r.converged and v["at_bound"] == "upper" and v["optimum"] == pytest.approx(0.004)
     assert not r.constraints[0]["active"]
     assert v["bound_price"] == pytest.approx((moved.objective - r.objective) / 4e-5, rel=0.02)
+
+
+def test_a_study_file_s_error_names_the_file_once(tmp_path):
+    raw = _study()
+    raw["plan"]["sped"] = raw["plan"].pop("speed")
+    path = tmp_path / "lunar.toml"
+    path.write_text(_toml(raw))
+    with pytest.raises(DesignError) as e:
+        mj.load_design(path)
+    assert str(e.value).startswith(f"{path}: unknown key plan.sped (did you mean plan.speed?)")

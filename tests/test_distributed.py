@@ -31,6 +31,9 @@ from mole_jax._sweep import COLUMNS, SUMMARY_UNITS, flat_members  # noqa: E402
 from mole_jax._sweep._distributed import exposure, worker_devices  # noqa: E402
 from mole_jax.cli import main  # noqa: E402
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 BASE = {"drive": {"duration": 1.0}, "solver": {"rtol": 1e-4}}
 #: Two axes, the first after the second in sorted order: a worker must keep the grid's order.
 AXES = {"drive.torque_bar": [0.0, 0.05], "drive.thrust_bar": [1.0, 2.0, 3.0, 4.0, 5.0]}
@@ -56,6 +59,8 @@ import json, sys
 import numpy as np
 import mole_jax
 from mole_jax._sweep import flat_members
+
+mole_jax.setup()
 ds = flat_members(mole_jax.sweep(json.loads(sys.argv[1]), json.loads(sys.argv[2]),
                                  **json.loads(sys.argv[3])))
 assert "distributed" not in sys.modules, "the single-process sweep imported distributed"
@@ -130,9 +135,9 @@ def _wait_for(predicate, timeout: float, what: str) -> None:
 # then its copy): the original task function is kept on the module the first time.
 _PRELOAD = """\
 import os, pathlib, time
-from mole_jax._sweep import _store
+from mole_jax._sweep import _distributed
 
-real = _store.__dict__.setdefault("mj_test_original", _store.run_chunk_task)
+real = _distributed.__dict__.setdefault("mj_test_original", _distributed.run_chunk_task)
 root = pathlib.Path(os.environ["MJ_TEST_DIR"])
 victim = os.environ.get("MJ_TEST_ROLE") == "victim"
 armed_calls = []
@@ -154,7 +159,7 @@ def run_chunk_task(spec_json, options, chunk_index, store_path):
     log("done", chunk_index, os.getpid(), stats["members"])
     return stats
 
-_store.run_chunk_task = run_chunk_task
+_distributed.run_chunk_task = run_chunk_task
 """
 
 

@@ -15,9 +15,9 @@ import pytest
 import xarray as xr
 
 from mole_jax import _sweep
-from mole_jax._plot import drawn_metric
 from mole_jax._sweep import SUMMARY_UNITS
-from mole_jax._sweep._dataset import KEPT_WHEN_FAILED, summary_rows
+from mole_jax._sweep._dataset import KEPT_WHEN_FAILED
+from mole_jax._sweep._plots import drawn_metric
 from mole_jax.cli import main
 from mole_jax.cli.sweep import ALL_FAILED, SOME_FAILED
 
@@ -76,6 +76,7 @@ def _assert_failed_blank(rows, ds, failed: list[int]) -> None:
         assert np.isfinite(np.asarray(flat[name].values, dtype=float)[ok]).all(), name
 
 
+@pytest.mark.slow
 def test_some_failed_exits_5_and_blanks_every_metric(tmp_path, capsys):
     code, captured, rows, ds = _sweep_cli(tmp_path, "some", [EASY, HARD, EASY], capsys)
     assert code == SOME_FAILED == 5
@@ -95,17 +96,8 @@ def test_all_failed_exits_3(tmp_path, capsys):
     _assert_failed_blank(rows, ds, [0, 1])
 
 
-def test_the_rule_holds_for_stores_written_before_it():
-    """summary.csv and the plots blank a failed member's metrics even where its store
-    holds values for them (as a store an earlier mole_jax wrote does)."""
-    per = {name: np.array([1.5, 2.5]) for name in _sweep._dataset.summary_csv_sources()}
-    per["status"] = np.array(["ok", "The maximum number of solver steps was reached."], object)
-    per["num_steps"] = np.array([27, 100])
-    header, rows = summary_rows(["k"], {"k": np.array([1.0, 2.0])}, per)
-    cells = dict(zip(header, zip(*rows, strict=True), strict=True))
-    assert cells["max_Rc_over_R"] == (1.5, pytest.approx(np.nan, nan_ok=True))
-    assert cells["final_x"][1] != cells["final_x"][1] and cells["work"][1] != cells["work"][1]
-    assert cells["duration"] == (1.5, 2.5) and cells["num_steps"] == (27, 100)
+def test_the_plots_do_not_draw_failed_members():
+    """The plots take a failed member's metric as NaN (not drawn), whatever it holds."""
     ds = xr.Dataset({"max_F_over_P": ("member", [0.1, 0.2])})
     drawn = drawn_metric(ds, "max_F_over_P", np.array([True, False]))
     assert drawn[0] == 0.1 and np.isnan(drawn[1])

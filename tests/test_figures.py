@@ -21,6 +21,7 @@ from mole_jax.paper import (
 )
 
 
+@pytest.mark.slow
 def test_figures_cli_one_figure(tmp_path, capsys):
     out = tmp_path / "figs"
     assert main(["figures", "--only", "11", "--out", str(out)]) == 0

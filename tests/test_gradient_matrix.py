@@ -9,11 +9,12 @@ transform                               solver      model
 ``jax.grad``                            Rodas4P2    test_gradients.py (every leaf, plan keys)
 ``jit(vmap(value_and_grad))``           Rodas4P2    PD lateral, layered soil (sharp, smooth)
 ``jacfwd`` (``ForwardMode``)            Rodas4P2    the same, one member
+``vmap(jacfwd)`` (``ForwardMode``)      Kvaerno5    the same, smooth layers
 grad of a mean over ``vmap``            Rodas4P     PD independent, total memory
-``vmap(grad)``                          Kvaerno5    PD lateral, constant soil
 ``jacrev`` (vector output)              Tsit5       open loop
 ``vmap(jacfwd)`` (``ForwardMode``)      Tsit5       open loop
-``vmap(grad)`` (interpolated adjoint)   Rodas4P2    PD lateral, smooth layered soil
+``vmap(value_and_grad)`` (interpolated  Rodas4P2    PD lateral, constant soil (test_adjoint.py)
+adjoint)
 ======================================  ==========  ==========================================
 
 The tracking losses differentiate with respect to ``plan.speed`` (log) and
@@ -28,11 +29,12 @@ sizes are held fixed (diffrax's controller is not differentiated) and whose erro
 watches the state, not its sensitivities, so its error is not the tolerance's. It is
 compared with central differences (step 1e-4) of solves at rtol 1e-10, whose noise is far
 below it: at rtol 1e-8 the gradients agree to 5e-3 of each gradient's largest component or
-better (1e-4 on most members); the tests allow 1e-2. Transforms of one loss agree with
+better (1e-4 on most members); the tests allow 1e-2. The exact derivative does not depend on
+the solver, so one Rodas4P2 forward program per model gives the finite differences for every
+solver and transform of that model (``rtol`` is data: the same program at rtol 1e-8 gives the
+values the gradients' programs must reproduce). Transforms of one loss agree with
 each other to 1e-5 where they share a trace (``jacfwd`` and the batch's reverse mode).
 """
-
-import dataclasses
 
 import diffrax
 import equinox as eqx
@@ -43,21 +45,20 @@ import pytest
 
 import mole_jax as mj
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 FD_REL = 1e-2
 SAME_REL = 1e-5
-#: The continuous adjoint against the checkpointed gradient (each has its own error).
-ADJOINT_REL = 1e-2
 FD_STEP = 1e-4
 
 
-def _solver(method, **kwargs):
-    return mj.SolverConfig(solver=method, rtol=1e-8, atol=1e-10, max_steps=8192, **kwargs)
-
-
-def _reference_solver(method):
-    """The finite differences' solves: tight enough that their noise (the adaptive steps
-    change with the parameters) is far below the gradient's own error."""
-    return mj.SolverConfig(solver=method, rtol=1e-10, atol=1e-12, max_steps=16384)
+#: One step budget for every forward program, so a reference solve at rtol 1e-10 and a
+#: solve at rtol 1e-8 are the same compiled program (``rtol`` is data).
+FORWARD_STEPS = 16384
+#: The reverse-mode programs' step budget (it sizes their checkpoints).
+REVERSE_STEPS = 8192
+RTOL, REFERENCE_RTOL = 1e-8, 1e-10
 
 
 def _tracking_model(actuation, soil, memory="incremental"):
@@ -71,21 +72,22 @@ def _tracking_model(actuation, soil, memory="incremental"):
     return mj.load_run(raw).model
 
 
-def _tracking_loss(base, solver):
+def _tracking_loss(base, method, max_steps, **solver):
     """A smooth scalar of positions, inclination, thrust, work and tracking error, as a
-    function of ``(log plan.speed, plan.kickoff_depth)`` and the layers' transition width.
-    (Not ``R_c/R``: its ``|sin|`` has a kink where the body is aligned with the path,
-    which central differences straddle.)"""
+    function of ``(log plan.speed, plan.kickoff_depth)``, the layers' transition width (m)
+    and the solve's ``rtol`` (``atol = 1e-2 rtol``). (Not ``R_c/R``: its ``|sin|`` has a
+    kink where the body is aligned with the path, which central differences straddle.)"""
 
-    def loss(theta, width=None):
+    def loss(theta, width=None, rtol=RTOL):
         plan = mj.Plan.dogleg(kickoff_depth=theta[1], radius=10.0, angle_deg=5.0,
                               total_depth=1.5, speed=jnp.exp(theta[0]))  # fmt: skip
         model = eqx.tree_at(lambda m: m.driver.plan, base, plan)
         if width is not None:
             model = eqx.tree_at(lambda m: m.regolith.profile.transition_width, model, width)
         ts = jnp.linspace(0.0, plan.duration, 21)
-        sol = mj.solve(model, ts, solver)
-        out = mj.outputs(model, sol)
+        config = mj.SolverConfig(solver=method, rtol=rtol, atol=1e-2 * rtol,
+                                 max_steps=max_steps, **solver)  # fmt: skip
+        out = mj.outputs(model, mj.solve(model, ts, config))
         return (
             jnp.mean(out["x"] ** 2 + 10 * out["y"] ** 2) + 100 * out["theta"][-1]
             + 1e-2 * jnp.mean(out["P"]) + 1e-2 * out["work"][-1]
@@ -120,18 +122,23 @@ THETA = jnp.asarray([[np.log(0.01), 0.4], [np.log(0.015), 0.45], [np.log(0.02), 
 
 
 class TestLayeredRodas4P2:
-    """PD lateral through two layers, sharp (width 0) and smooth (width 0.2 m)."""
+    """PD lateral through two layers, sharp (width 0) and smooth (width 0.2 m), by
+    Rodas4P2 (reverse and forward mode) and Kvaerno5 (forward mode)."""
 
     base = _tracking_model(
         "lateral", {"model": "layered", "interfaces": [0.6], "k1": [10.0, 20.0], "k2_over_k1": 0.5}
     )
-    loss = staticmethod(_tracking_loss(base, _solver(mj.Rodas4P2())))
+    loss = staticmethod(_tracking_loss(base, mj.Rodas4P2(), REVERSE_STEPS))
     forward_loss = staticmethod(
-        _tracking_loss(base, _solver(mj.Rodas4P2(), adjoint=diffrax.ForwardMode()))
+        _tracking_loss(base, mj.Rodas4P2(), REVERSE_STEPS, adjoint=diffrax.ForwardMode())
     )
-    reference = staticmethod(_tracking_loss(base, _reference_solver(mj.Rodas4P2())))
+    kvaerno5_loss = staticmethod(
+        _tracking_loss(base, diffrax.Kvaerno5(), REVERSE_STEPS, adjoint=diffrax.ForwardMode())
+    )
+    solve = staticmethod(_tracking_loss(base, mj.Rodas4P2(), FORWARD_STEPS))
     points = jnp.concatenate([THETA, THETA[:2]])
     widths = jnp.asarray([0.2, 0.2, 0.2, 0.0, 0.0])
+    smooth = np.asarray(widths) > 0
 
     @pytest.fixture(scope="class")
     @classmethod
@@ -142,23 +149,26 @@ class TestLayeredRodas4P2:
     @pytest.fixture(scope="class")
     @classmethod
     def forward(cls):
-        return jax.jit(jax.vmap(cls.loss))
+        """The forward solve, ``rtol`` as data: the values at rtol 1e-8, and the finite
+        differences' solves at 1e-10."""
+        return jax.jit(jax.vmap(cls.solve))
 
     @pytest.fixture(scope="class")
     @classmethod
-    def exact(cls):
-        return jax.jit(jax.vmap(cls.reference))
+    def exact(cls, forward):
+        """Central differences of every member at rtol 1e-10."""
+        rtol = jnp.full(cls.widths.shape, REFERENCE_RTOL)
+        return _central(lambda p: forward(p, cls.widths, rtol), cls.points)
 
     def test_value_and_grad_finite_and_values_equal_the_forward(self, batched, forward):
         values, grads = batched
         assert np.all(np.isfinite(grads))
-        np.testing.assert_allclose(values, forward(self.points, self.widths), rtol=1e-12)
+        rtol = jnp.full(self.widths.shape, RTOL)
+        np.testing.assert_allclose(values, forward(self.points, self.widths, rtol), rtol=1e-12)
 
     def test_smooth_layers_match_finite_differences(self, batched, exact):
         _, grads = batched
-        smooth = np.asarray(self.widths) > 0
-        fd = _central(exact, self.points[smooth], self.widths[smooth])
-        _assert_close(grads[smooth], fd, FD_REL, "smooth layers")
+        _assert_close(grads[self.smooth], exact[self.smooth], FD_REL, "smooth layers")
 
     def test_sharp_layers_speed_matches_finite_differences(self, batched, exact):
         """A sharp interface is a jump of the vector field in the state, which the solve
@@ -166,55 +176,53 @@ class TestLayeredRodas4P2:
         the parameter whose effect on the crossing cancels (the speed, which scales time
         alone) is compared; the kickoff's is finite, and documented as not exact."""
         _, grads = batched
-        sharp = np.asarray(self.widths) == 0
-        fd = _central(exact, self.points[sharp], self.widths[sharp])
-        _assert_close(grads[sharp][:, 0], fd[:, 0], FD_REL, "sharp layers, speed")
+        sharp = ~self.smooth
+        _assert_close(grads[sharp][:, 0], exact[sharp][:, 0], FD_REL, "sharp layers, speed")
 
     def test_jacfwd_forward_mode_equals_reverse(self, batched):
         jac = jax.jit(jax.jacfwd(self.forward_loss))(self.points[2], self.widths[2])
         _assert_close(jac, batched[1][2], SAME_REL, "jacfwd against vmap(value_and_grad)")
 
-    def test_interpolated_adjoint_equals_checkpoint(self, batched):
-        """The continuous adjoint (`mole_jax.InterpolatedAdjoint`) against the checkpointed
-        reverse mode, on the smooth-layer members: two approximations of one derivative
-        (measured 2.8e-3 apart at rtol 1e-8, where the checkpointed one is within 5e-4 of
-        the finite differences; constant soil: `tests/test_adjoint.py`)."""
-        smooth = np.asarray(self.widths) > 0
-        loss = _tracking_loss(self.base, _solver(mj.Rodas4P2(), adjoint=mj.InterpolatedAdjoint()))
-        grads = jax.jit(jax.vmap(jax.grad(loss)))(self.points[smooth], self.widths[smooth])
-        _assert_close(grads, batched[1][smooth], ADJOINT_REL, "interpolated against checkpoint")
+    def test_kvaerno5_vmap_jacfwd_matches_finite_differences(self, exact):
+        """An ESDIRK (diffrax's own Newton iterations) in forward mode, batched over
+        members of different durations, against the same finite differences."""
+        jac = jax.jit(jax.vmap(jax.jacfwd(self.kvaerno5_loss)))(
+            self.points[self.smooth], self.widths[self.smooth]
+        )
+        _assert_close(jac, exact[self.smooth], FD_REL, "Kvaerno5 vmap(jacfwd)")
 
 
 class TestTotalMemoryRodas4P:
     """PD independent, total memory: the gradient of a batch's mean loss."""
 
     base = _tracking_model("independent", {"model": "constant", "k1": 10.0, "k2": 5.0}, "total")
-    # rtol 1e-9: at 1e-8 this batch's gradient is 0.8 % of its largest component from the
-    # exact one on its second member (0.13 % at 1e-9): the gradient's error is not the
-    # tolerance's, and Rodas4P's gradient gains from tightening (module docstring).
-    loss = staticmethod(
-        _tracking_loss(base, dataclasses.replace(_solver(mj.Rodas4P()), rtol=1e-9, atol=1e-11))
-    )
-    reference = staticmethod(_tracking_loss(base, _reference_solver(mj.Rodas4P())))
+    loss = staticmethod(_tracking_loss(base, mj.Rodas4P(), REVERSE_STEPS))
+    solve = staticmethod(_tracking_loss(base, mj.Rodas4P(), FORWARD_STEPS))
 
     def test_grad_of_mean_over_vmap(self):
-        grads = jax.jit(jax.grad(lambda th: jnp.mean(jax.vmap(self.loss)(th))))(THETA)
+        # rtol 1e-9: at 1e-8 this batch's gradient is 0.8 % of its largest component from
+        # the exact one on its second member (0.13 % at 1e-9): the gradient's error is not
+        # the tolerance's, and Rodas4P's gradient gains from tightening (module docstring).
+        rtol = jnp.full(THETA.shape[0], 1e-9)
+
+        def mean(th):
+            return jnp.mean(jax.vmap(self.loss, in_axes=(0, None, 0))(th, None, rtol))
+
+        grads = jax.jit(jax.grad(mean))(THETA)
         # d mean / d theta_i = (d loss_i / d theta_i) / n
-        fd = _central(jax.jit(jax.vmap(self.reference)), THETA) / THETA.shape[0]
+        solve = jax.jit(jax.vmap(self.solve, in_axes=(0, None, 0)))
+        reference = jnp.full(THETA.shape[0], REFERENCE_RTOL)
+        fd = _central(lambda th: solve(th, None, reference), THETA) / THETA.shape[0]
         _assert_close(grads, fd, FD_REL, "grad of the mean")
 
 
-class TestConstantKvaerno5:
-    """PD lateral in constant soil with an ESDIRK: vmap(grad)."""
+def _solver(method, **kwargs):
+    return mj.SolverConfig(solver=method, rtol=RTOL, atol=1e-2 * RTOL, max_steps=8192, **kwargs)
 
-    base = _tracking_model("lateral", {"model": "constant", "k1": 10.0, "k2": 5.0})
-    loss = staticmethod(_tracking_loss(base, _solver(diffrax.Kvaerno5())))
-    reference = staticmethod(_tracking_loss(base, _reference_solver(diffrax.Kvaerno5())))
 
-    def test_vmap_grad(self):
-        grads = jax.jit(jax.vmap(jax.grad(self.loss)))(THETA[:2])
-        fd = _central(jax.jit(jax.vmap(self.reference)), THETA[:2])
-        _assert_close(grads, fd, FD_REL, "Kvaerno5 vmap(grad)")
+def _reference_solver(method):
+    return mj.SolverConfig(solver=method, rtol=REFERENCE_RTOL, atol=1e-2 * REFERENCE_RTOL,
+                           max_steps=FORWARD_STEPS)  # fmt: skip
 
 
 class TestOpenLoopTsit5:

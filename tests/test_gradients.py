@@ -8,6 +8,9 @@ import pytest
 
 import mole_jax as mj
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 RAW = {
     "robot": {"a_over_b": 0.5},
     "control": {"actuation": "lateral"},  # so that l_F enters the motion

@@ -43,6 +43,7 @@ def test_new_values_do_not_recompile():
     assert _cache_size() == before
 
 
+@pytest.mark.slow
 def test_traced_solve_traces_once():
     """`solve` under a user's jit: one trace serves every parameter value."""
 
@@ -56,6 +57,7 @@ def test_traced_solve_traces_once():
     assert len(set(values)) == 3
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop():
     """Batched runs equal single runs. Not bit for bit: XLA fuses (and rounds) batched
     and unbatched arithmetic differently, and a rounding-level change can flip one
@@ -81,12 +83,14 @@ def test_vmap_equals_loop():
     assert bool(jnp.all(batched.ok))
 
 
+@pytest.mark.slow
 def test_max_steps_is_an_error_naming_the_run():
     cfg = _variant(0)
     ts = np.linspace(0.0, 250.0, N_SAVE)
     with pytest.raises(
         mj.SimulationError,
-        match=r"my-run: solver failed after \d+ steps: The maximum number of solver steps",
+        match=r"my-run: solver failed after \d+ steps \(t = [0-9.e+-]+ s reached, "
+        r"[0-9.e+-]+ s not, of 250 s\): The maximum number of solver steps",
     ):
         mj.simulate(cfg.model, ts, mj.SolverConfig(max_steps=10), name="my-run")
     sol = mj.simulate(cfg.model, ts, mj.SolverConfig(max_steps=10), throw=False)

@@ -13,6 +13,9 @@ from mole_jax._calibrate import _lm, _multistart, _profile, _statistics
 from mole_jax._calibrate._convergence import Convergence
 from mole_jax._progress import QuietProgressMeter
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 
 def _rosenbrock(u: np.ndarray) -> _lm.Evaluation:
     """Residuals ``(10 (y - x^2), 1 - x)``: the minimum 0 at (1, 1) in a curved valley."""
@@ -303,8 +306,9 @@ def test_multistart_finds_both_minima():
         data = {"t": ts, "x": np.asarray(out["x"])}
         refs.append(mj.Reference(_push(10.0), data, name=f"cx{cx:g}", scales={"x": 0.01}))
     bounds = {"damping.cx": [1.0, 200.0]}
-    r = mj.calibrate(refs, ["damping.cx"], loss="cauchy", robust_scale=0.05, starts=6,
-                     bounds=bounds, progress=False, profile="none")  # fmt: skip
+    r = mj.calibrate(refs, ["damping.cx"], robust=mj.Robust("cauchy", scale=0.05),
+                     multistart=mj.MultiStart(starts=6), bounds=bounds, progress=False,
+                     profile=None)  # fmt: skip
     ms = r.multistart
     assert ms["starts"] == 6 and ms["failed"] == 0 and len(ms["optima"]) >= 2
     found = [o["parameters"]["damping.cx"] for o in ms["optima"]]
@@ -333,7 +337,7 @@ def test_sensor_time_offset_and_bias_are_recovered():
         data[c] = clean + 0.005 * np.std(clean) * rng.standard_normal(ts.size)
     data["x"] = data["x"] + bias
     ref = mj.Reference(_push(20.0), data, name="log", offset=[-0.5, 0.5], bias=["x"])
-    r = mj.calibrate([ref], ["damping.cx"], progress=False, profile="none")
+    r = mj.calibrate([ref], ["damping.cx"], progress=False, profile=None)
     assert r.converged, r.stop_reason
     assert r.names == ["damping.cx", "log.offset", "log.bias.x"]
     fitted = dict(zip(r.names, zip(r.values, r.errors, strict=True), strict=True))
@@ -378,14 +382,15 @@ def test_lbfgs_wolfe_search_converges_on_rosenbrock(n):
     function from the classic start, and says it converged; every accepted step keeps the
     curvature pair positive (the search's curvature condition)."""
     from mole_jax._calibrate._convergence import Convergence
-    from mole_jax._calibrate._optimisers import LBFGS, Point, optimise
+    from mole_jax._calibrate._optimisers import LBFGSStepper, Point, optimise
     from mole_jax._progress import QuietProgressMeter
 
     evaluate = _rosenbrock_scalar(n)
     u0 = np.tile([-1.2, 1.0], n)[:n]
     value, grad, _ = evaluate(u0)
     rule = Convergence(ftol=1e-14, gtol=1e-10)
-    fit = optimise(LBFGS(evaluate, rule), Point(u0, value, grad), 500, rule, QuietProgressMeter())
+    fit = optimise(LBFGSStepper(evaluate, rule), Point(u0, value, grad), 500, rule,
+                   QuietProgressMeter())  # fmt: skip
     assert fit.converged, fit.reason
     np.testing.assert_allclose(fit.point.u, np.ones(n), atol=1e-5)
     assert fit.point.value == pytest.approx(1.0, abs=1e-10)

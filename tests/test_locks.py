@@ -64,6 +64,7 @@ def _finish(proc: subprocess.Popen) -> tuple[int, str, str]:
     return proc.returncode, out, err
 
 
+@pytest.mark.slow
 def test_a_second_resume_of_a_store_is_refused(tmp_path, capsys):
     f = _file(tmp_path, GRID)
     out = tmp_path / "out"

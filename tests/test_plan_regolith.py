@@ -33,6 +33,7 @@ def test_negative_angle_mirrors():
         assert float(pa[1]) == pytest.approx(-float(pb[1]))
 
 
+@pytest.mark.slow
 def test_planned_state_and_rate():
     plan = mj.Plan.dogleg(speed=0.002)
     q, qdot = plan.state(jnp.asarray(2000.0))  # s = 4 m, on the arc
@@ -45,6 +46,7 @@ def test_planned_state_and_rate():
     assert float(q_end[0]) == pytest.approx(10.0) and float(jnp.abs(qdot_end).max()) == 0.0
 
 
+@pytest.mark.slow
 def test_nearest_matches_brute_force():
     plan = mj.Plan.dogleg(kickoff_depth=1.0, radius=5.0, angle_deg=40.0, total_depth=6.0)
     s_grid = jnp.linspace(0.0, plan.length, 20001)
@@ -71,6 +73,7 @@ def test_borehole_ratio_formula():
     )
 
 
+@pytest.mark.slow
 def test_layered_profile_sharp_and_smooth():
     sharp = mj.LayeredProfile(interfaces=[2.0, 7.3], k1=[1.0, 100.0, 1.0], k2=[0.5, 50.0, 0.5])
     k1, _ = sharp.stiffness(jnp.asarray([0.0, 1.999, 2.0, 5.0, 7.3, 9.0]))
@@ -125,7 +128,7 @@ def test_robot_geometry():
     robot = mj.Robot(a_over_b=0.25)
     assert float(robot.b) == pytest.approx(0.8) and float(robot.a) == pytest.approx(0.2)
     assert float(robot.inertia) == pytest.approx((0.2**3 + 0.8**3) / 3)
-    with pytest.raises(ValueError, match="robot.mass"):
+    with pytest.raises(ValueError, match=r"Robot\.mass must be > 0"):
         mj.Robot(mass=-1.0)
 
 

@@ -12,14 +12,19 @@ runs and once for the prior-only runs.
 import json
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _runs import open_loop_run_toml
 
 import mole_jax as mj
 import mole_jax.cli
 from mole_jax._calibrate import _posterior, _statistics, _transforms
+
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
 
 pytest.importorskip("blackjax")
 az = pytest.importorskip("arviz")
@@ -67,8 +72,8 @@ def optimum(problem):
 
 @pytest.fixture(scope="module")
 def posterior(problem, optimum):
-    return _posterior.sample_posterior(problem, optimum[0], chains=CHAINS, warmup=WARMUP,
-                                       draws=DRAWS, seed=1, progress=False)  # fmt: skip
+    sampler = mj.NUTS(chains=CHAINS, warmup=WARMUP, draws=DRAWS, seed=1)
+    return mj.sample_posterior(problem, optimum[0], sampler, progress=False)
 
 
 def test_posterior_sd_matches_gauss_newton(posterior, optimum):
@@ -101,10 +106,8 @@ def test_posterior_sd_matches_gauss_newton(posterior, optimum):
 def test_prior_is_recovered_without_data(problem, optimum):
     # No likelihood: the draws must follow the priors in natural units, which holds only
     # if the density in u includes log |dp/du| (flat in u would pile up at the bounds).
-    post = _posterior.sample_posterior(
-        problem, optimum[0], chains=CHAINS, warmup=WARMUP, draws=250, seed=3, prior_only=True,
-        progress=False,
-    )  # fmt: skip
+    sampler = mj.NUTS(chains=CHAINS, warmup=WARMUP, draws=250, seed=3)
+    post = mj.sample_posterior(problem, optimum[0], sampler, prior_only=True, progress=False)
     cx, ctheta = post.samples.reshape(-1, 2).T
     ess = min(post.ess_bulk.values())
     assert ess > 300, post.ess_bulk
@@ -165,11 +168,11 @@ def test_posterior_nc_round_trip(posterior, tmp_path):
 
 
 def test_failed_point_has_minus_inf_and_zero_gradient(problem, optimum):
-    target = _posterior._Target(
+    target = _posterior._density.Target(
         objective=problem.objective, kappa=(jnp.zeros(6),), weight=jnp.zeros(1),
         center=jnp.zeros(2), sqrt_cov=jnp.eye(2), prior_only=True,
     )  # fmt: skip
-    f = jax.value_and_grad(_posterior._guarded(target))
+    f = jax.value_and_grad(_posterior._density.guarded(target))
     value, grad = f(jnp.array([0.5, -1.0]))
     assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(grad)))
     value, grad = f(jnp.array([_posterior.U_BOX + 1.0, 0.0]))  # outside the box
@@ -187,25 +190,63 @@ def test_failed_point_has_minus_inf_and_zero_gradient(problem, optimum):
         ({"target_accept": 1.0}, r"posterior\.target_accept must be a number in \(0, 1\)"),
         ({"max_tree_depth": 20}, r"posterior\.max_tree_depth must be an integer in 1\.\.15"),
         ({"noise": 0.1}, r"posterior\.noise must be a table"),
-        ({"noise": {"push": {"z": 0.1}}}, r"unknown key posterior\.noise\.push\.z"),
+        (
+            {"noise": {"push": {"z": 0.1}}},
+            r"posterior\.noise\.push\.z is not a channel; "
+            r"channels: x, y, theta, P, F, M",
+        ),
         ({"noise": {"push": {"x": -1.0}}}, r"posterior\.noise\.push\.x must be a positive"),
     ],
 )
-def test_option_errors(options, match):
+def test_option_errors(tmp_path, options, match):
+    # A study's [posterior] table builds `NUTS`; its errors name the table's key (the
+    # object's own name its field: NUTS.chains).
+    table = "".join(f"{k} = {_toml(v)}\n" for k, v in options.items())
+    (tmp_path / "study.toml").write_text(
+        f'[fit]\nparameters = ["damping.cx"]\n[posterior]\n{table}'
+        '[[reference]]\ndata = "missing.csv"\n'
+    )
     with pytest.raises(mj.ConfigError, match=match):
-        _posterior.check_posterior_options(options)
+        mj.load_study(tmp_path / "study.toml")
+    if "chain" not in options:
+        with pytest.raises(mj.ConfigError, match=match.replace("posterior", "NUTS", 1)):
+            mj.NUTS(**options)
 
 
-def test_defaults_and_problem_level_errors(problem, optimum):
-    assert _posterior.check_posterior_options({}) == _posterior.POSTERIOR_OPTIONS
+def _toml(value) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
+    return repr(value)
+
+
+def test_problem_level_errors(problem, optimum):
     p = optimum[0]
-    with pytest.raises(mj.ConfigError, match=r"posterior\.noise\.pull: no such reference"):
-        _posterior.sample_posterior(problem, p, noise={"pull": {"x": 1e-3}}, progress=False)
-    with pytest.raises(mj.ConfigError, match=r"noise\.push\.P: not a fitted channel"):
-        _posterior.sample_posterior(problem, p, noise={"push": {"P": 1e-3}}, progress=False)
+    with pytest.raises(mj.ConfigError, match=r"NUTS\.noise\.pull \(posterior\.noise\.pull\): no "):
+        mj.sample_posterior(problem, p, mj.NUTS(noise={"pull": {"x": 1e-3}}), progress=False)
+    with pytest.raises(mj.ConfigError, match=r"noise\.push\.P\): not a fitted channel"):
+        mj.sample_posterior(problem, p, mj.NUTS(noise={"push": {"P": 1e-3}}), progress=False)
+    with pytest.raises(mj.ConfigError, match=r"sampler must be mj\.NUTS\(\.\.\.\), got \{"):
+        mj.sample_posterior(problem, p, {"chains": 2}, progress=False)
     unbounded = mj.build_problem([mj.Reference(TRUTH, _data(problem))], PARAMS)
     with pytest.raises(mj.ConfigError, match=r"prior_only needs finite bounds.*damping\.cx"):
-        _posterior.sample_posterior(unbounded, p, prior_only=True, progress=False)
+        mj.sample_posterior(unbounded, p, prior_only=True, progress=False)
+
+
+def test_new_sampler_values_do_not_recompile(problem, optimum):
+    # Seed, warmup and draw counts, target acceptance rate: data of the compiled chunk of
+    # NUTS steps, not structure (the chains and the tree depth are). On the prior alone:
+    # no solves, the same program whatever the data.
+    counts = []
+    for k, (draws, accept) in enumerate([(30, 0.8), (55, 0.9)]):
+        sampler = mj.NUTS(chains=CHAINS, warmup=WARMUP + 25 * k, draws=draws, seed=7 + k,
+                          target_accept=accept)  # fmt: skip
+        post = mj.sample_posterior(problem, optimum[0], sampler, prior_only=True, progress=False)
+        assert post.samples.shape == (CHAINS, draws, 2)
+        assert post.settings["target_accept"] == accept
+        counts.append(eqx.debug.get_num_traces(_posterior._sampler.chunk))
+    assert counts[1] == counts[0], counts
 
 
 def _data(problem) -> dict:
@@ -241,26 +282,6 @@ def test_cli_posterior_refuses_a_bad_table_before_any_work(tmp_path, capsys):
         assert not out.exists()
 
 
-_RUN_TOML = """\
-gravity = "moon"
-[soil]
-model = "constant"
-k1 = 10.0
-k2 = 5.0
-[damping]
-cx = 10.0
-cy = 10.0
-ctheta = 10.0
-[drive]
-thrust = 20.0
-lateral = 0.05
-torque = 0.02
-duration = 2.0
-[solver]
-method = "tsit5"
-"""
-
-
 def test_cli_posterior_whose_chains_diverge_keeps_the_fit(problem, posterior, tmp_path, capsys):
     # The [posterior] table claims a noise level of 1e-12 m on x, far below the fit's
     # residuals (about 1e-5 m), and warmup 0 keeps the step size at its start: nearly
@@ -268,12 +289,12 @@ def test_cli_posterior_whose_chains_diverge_keeps_the_fit(problem, posterior, tm
     # noise), so no chain explores the posterior. The posterior is marked failed, the
     # fit is written, and the exit status says the run was partial. (The study has the
     # structure of `problem`, whose fit and sampler programs are already compiled.)
-    assert TRUTH["damping"] == {"cx": 10.0, "cy": 10.0, "ctheta": 10.0}  # as _RUN_TOML
+    assert TRUTH["damping"] == {"cx": 10.0, "cy": 10.0, "ctheta": 10.0}  # as open_loop_run_toml
     data = _data(problem)
     cols = ["t", "x", "y", "theta"]
     np.savetxt(tmp_path / "push.csv", np.stack([data[c] for c in cols], axis=1), delimiter=",",
                header=",".join(cols), comments="")  # fmt: skip
-    (tmp_path / "run.toml").write_text(_RUN_TOML)
+    (tmp_path / "run.toml").write_text(open_loop_run_toml())
     (tmp_path / "study.toml").write_text(
         '[fit]\nparameters = ["damping.cx", "damping.ctheta"]\nprofile = "none"\n'
         '[fit.bounds]\n"damping.cx" = [0.0, 50.0]\n"damping.ctheta" = [1.0, 100.0]\n'

@@ -2,9 +2,9 @@
 recompile), exported beside the persistent cache and kept as a compiled executable so a
 second process skips tracing and lowering, and never reusing a file whose key differs.
 
-The cross-process tests run real subprocesses (the cache is set up when mole_jax is
-imported) on a small function of an equinox module; whether a process traced is read
-from the program's own counters, not from timings.
+The cross-process tests run real subprocesses (each sets the cache up with
+`mole_jax.setup`, as the command line does) on a small function of an equinox module;
+whether a process traced is read from the program's own counters, not from timings.
 """
 
 import json
@@ -16,15 +16,21 @@ import sys
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mole_jax import _program
 from mole_jax._program import Program
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 SCRIPT = r"""
 import json, sys
 import equinox as eqx, jax, jax.numpy as jnp
-import mole_jax  # sets up the cache
+import mole_jax
 from mole_jax._program import Program
+
+mole_jax.setup()  # the cache (importing mole_jax does not set it up)
 
 class Poly(eqx.Module):
     coeffs: jax.Array
@@ -90,6 +96,7 @@ def test_a_compile_from_jaxs_cache_is_told_from_a_fresh_one(tmp_path):
     a second process (the case where `compile_cached` must not keep the executable)."""
     code = (
         "import jax, jax.numpy as jnp, mole_jax; from mole_jax import _program\n"
+        "mole_jax.setup()\n"
         "f = jax.jit(lambda x: jnp.sin(x) * 3.0 + x)\n"
         "lowered = f.lower(jax.ShapeDtypeStruct((7,), jnp.float32))\n"
         "before = getattr(_program._HITS, 'n', 0)\n"

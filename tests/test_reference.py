@@ -6,6 +6,9 @@ import pytest
 
 import mole_jax as mj
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 CASES = [
     "table2_track",
     "penetration_moon_pbar5",

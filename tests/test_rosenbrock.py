@@ -28,6 +28,7 @@ def _nonautonomous(t, y, args):
     return jnp.stack([jnp.cos(t) * y[0], y[0] - jnp.sin(t) * y[1]])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(METHODS))
 def test_order_nonstiff(name):
     """y1 = exp(sin t) exactly; the order is measured on y1 at t = 2."""
@@ -42,6 +43,7 @@ def test_order_nonstiff(name):
     assert order - 0.2 < _order(2.0 / np.array(ns), errors) < order + 0.4, errors
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,low", [("rodas4p", 2.8), ("rodas4p2", 2.8)])
 def test_prothero_robinson_keeps_order(name, low):
     """A stiff mode driven by a smooth forcing, y' = lam (y - sin t) + cos t, lam = -1e6:
@@ -66,6 +68,7 @@ def test_prothero_robinson_keeps_order(name, low):
     assert _order(1.0 / np.array(ns), ros3) < 2.3, ros3
 
 
+@pytest.mark.slow
 def test_dense_output_order():
     """Rodas4P2's interpolant (from its stages, no extra evaluation) is 3rd order:
     errors at mid-step times shrink at least 8x per halving."""
@@ -105,6 +108,7 @@ def _state_and_jacobian(raw, t):
     return cfg.model, z, jac
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_model_jacobian_has_the_block_structure(variant):
     """What `SecondOrderBlocks` relies on, for every driver, memory, projection and
@@ -141,6 +145,7 @@ def test_block_solve_on_a_foreign_state_is_a_clear_error():
         _fixed(mj.Rodas4P2(), _nonautonomous, jnp.array([1.0, 0.0]), 1.0, 4)
 
 
+@pytest.mark.slow
 def test_dense_lu_on_the_model_equals_blocks():
     cfg = mj.load_run({})
     ts = np.linspace(0.0, cfg.duration, 41)
@@ -170,6 +175,7 @@ def test_plan_side_at_a_jump():
         plan.state(j, "middle")
 
 
+@pytest.mark.slow
 def test_jumps_cost_no_creeping():
     """The Table 2 run crosses two segment changes and ends with the plan. At the
     benchmark tolerance the default solver takes 52 steps (10 rejected); a solver that

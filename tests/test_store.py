@@ -58,6 +58,7 @@ def grid():
     return _sweep_of(GRID)
 
 
+@pytest.mark.slow
 def test_streamed_grid_equals_in_memory(grid, tmp_path):
     streamed = _sweep_of(GRID, store=tmp_path / "sweep.zarr")
     assert streamed["x"].dims == ("drive.thrust", "drive.duration", "progress")
@@ -80,13 +81,13 @@ def test_streamed_grid_equals_in_memory(grid, tmp_path):
 
 
 def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
-    """The numeric variables' chunks are written without zarr (`_store._RawArray`): each
+    """The numeric variables' chunks are written without zarr (`_zarr_raw.RawArray`): each
     file holds exactly the bytes zarr itself writes for the same rows (a full chunk, the
     padded edge chunk, an int summary), an all-NaN chunk is not stored, as in zarr, and
     an array zarr compresses is left to zarr."""
     import zarr
 
-    from mole_jax._sweep._store import _RawArray
+    from mole_jax._sweep._zarr_raw import RawArray
 
     path = tmp_path / "sweep.zarr"
     _sweep_of(GRID, store=path)
@@ -95,7 +96,7 @@ def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
     compared = 0
     for name in ("x", "num_steps", "final_x", "e_axial"):
         a = g[name]
-        assert _RawArray.of(path / name, a) is not None, name
+        assert RawArray.of(path / name) is not None, name
         sep = a.metadata.chunk_key_encoding.separator
         assert sep == "."  # flat keys: no folder per chunk
         b = twin.create_array(name, shape=a.shape, chunks=a.chunks, dtype=a.dtype,
@@ -114,7 +115,7 @@ def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
     # The text variables (``vlen-utf8``) and the chunk flags are written raw too.
     for name in ("status", "warnings", "chunk_done"):
         a = g[name]
-        assert _RawArray.of(path / name, a) is not None, name
+        assert RawArray.of(path / name) is not None, name
         b = twin.create_array(name, shape=a.shape, chunks=a.chunks, dtype=a.dtype,
                               fill_value=a.metadata.fill_value, compressors=None,
                               chunk_key_encoding={"name": "default", "separator": "."})  # fmt: skip
@@ -137,7 +138,7 @@ def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
         if store == "zarrs.zarr":
             t[:] = texts
             continue
-        raw = _RawArray.of(tmp_path / store / "t", t)
+        raw = RawArray.of(tmp_path / store / "t")
         assert raw is not None
         for chunk in range(3):
             assert raw.write(chunk, 3 * chunk, texts[3 * chunk : 3 * chunk + 3])
@@ -156,13 +157,13 @@ def test_raw_chunk_files_are_zarrs_own(grid, tmp_path):
         nested = zarr.open_group(tmp_path / "nested.zarr", mode="w", zarr_format=3)
         c = nested.create_array("x", shape=g["x"].shape, chunks=g["x"].chunks, dtype="float64",
                                 fill_value=np.nan, compressors=None)  # fmt: skip
-        raw = _RawArray.of(tmp_path / "nested.zarr" / "x", c)
+        raw = RawArray.of(tmp_path / "nested.zarr" / "x")
         assert raw is not None and raw.write(0, 0, blocks)
         written = (tmp_path / "nested.zarr" / "x" / "c" / "0" / "0").read_bytes()
         assert written == (tmp_path / "twin.zarr" / "x" / "c.0.0").read_bytes()
         np.testing.assert_array_equal(c[: len(x)], x)
-    packed = twin.create_array("packed", shape=(4,), chunks=(2,), dtype="float64")
-    assert _RawArray.of(tmp_path / "twin.zarr" / "packed", packed) is None  # zstd: zarr's
+    twin.create_array("packed", shape=(4,), chunks=(2,), dtype="float64")
+    assert RawArray.of(tmp_path / "twin.zarr" / "packed") is None  # zstd: zarr's
 
 
 def test_streamed_zip_and_summary_csv_equal_in_memory(tmp_path):
@@ -189,6 +190,7 @@ NO_XARRAY = """
 import json, sys
 import mole_jax
 from mole_jax import _sweep
+mole_jax.setup()
 sw = _sweep.prepare(json.loads(sys.argv[1]), json.loads(sys.argv[2]), mode="zip", num_save=7,
                     chunk_size=2)
 store = sw.run_to_store(sys.argv[3])
@@ -211,18 +213,58 @@ def test_a_store_and_its_summary_csv_without_xarray(tmp_path):
     assert (tmp_path / "s.csv").read_text() == (tmp_path / "mem.csv").read_text()
 
 
-def test_chunk_metrics_equal_member_metrics():
+def test_raw_writer_is_checked_against_this_zarr():
+    """The store writes chunk files itself (`_zarr_raw`) only under a zarr release whose
+    own files it was checked to reproduce; under another it writes through zarr's API.
+    This fails on a zarr release not yet checked, so that it is checked, not skipped."""
+    from mole_jax._sweep import _zarr_raw
+
+    version = _zarr_raw.zarr_version()
+    assert _zarr_raw.checked(version), (
+        f"zarr {version} is not in mole_jax._sweep._zarr_raw.CHECKED_ZARR "
+        f"{_zarr_raw.CHECKED_ZARR}: sweep stores are written through zarr's API (correct, "
+        "slower). Run tests/test_store.py and tests/test_store_faults.py under it; if they "
+        "pass (test_raw_chunk_files_are_zarrs_own compares the raw writer's files with "
+        "zarr's own), add its major.minor to CHECKED_ZARR, else fix _zarr_raw.py"
+    )
+    assert not _zarr_raw.checked("2.18.3") and not _zarr_raw.checked("99.0.0")
+
+
+def test_unchecked_zarr_writes_through_its_api(grid, tmp_path, monkeypatch):
+    """Under a zarr release the raw writer was not checked against, every chunk goes
+    through zarr's public API: the same dataset, and a store that checks clean."""
+    from mole_jax._sweep import _zarr_raw
+
+    monkeypatch.setattr(_zarr_raw, "checked", lambda version=None: False)
+    path = tmp_path / "sweep.zarr"
+    _same(_sweep_of(GRID, store=path), grid)
+    assert _zarr_raw.RawArray.of(path / "x") is None
+    assert _sweep.verify_store(path).clean
+
+
+def test_sweep_metrics_equal_run_metrics():
+    """A sweep's per-member metrics (a block of members at once) equal, to the bit, those
+    `summary.json` reports for each member run alone (None where a sweep has NaN)."""
+    from mole_jax._run import OPTIONAL_METRICS, batch_metrics, metrics
+
     rng = np.random.default_rng(0)
     cols = {c: rng.normal(size=(5, 9)) for c in _sweep.COLUMNS}
     cols["tracking_error"][0] = np.nan  # an open-loop member
     cols["Rc_over_R"][0] = np.nan
     cols["F_over_P"][1, 3] = np.inf
     cols["F"][2] = np.nan
-    block = _sweep.chunk_metrics(cols)
+    block = batch_metrics(cols)
+    undefined = set()
     for i in range(5):
-        one = _sweep.member_metrics({c: v[i] for c, v in cols.items()})
+        one = metrics({c: v[i] for c, v in cols.items()})
+        assert list(one) == list(block)
         for k, v in one.items():
-            np.testing.assert_array_equal(block[k][i], v, err_msg=k)
+            if v is None:
+                assert k in OPTIONAL_METRICS and np.isnan(block[k][i]), (i, k)
+                undefined.add(k)
+            else:
+                assert isinstance(v, float) and v == block[k][i], (i, k)
+    assert {"max_Rc_over_R", "rms_error", "max_F"} <= undefined  # the cases were exercised
 
 
 def test_summaries_only(grid, tmp_path):
@@ -309,6 +351,7 @@ def test_resume_refuses_another_sweep_and_a_missing_store(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     """SIGKILL a real ``mole-jax sweep`` once its first chunk is marked done, then
     ``--resume``: the result equals an uninterrupted sweep, every member once."""

@@ -1,9 +1,8 @@
 """A sweep store's faults, injected into a real finished store: a chunk file cut short, a
 byte flipped in another, a third deleted, a flag left without its data. Verification
 (`verify_store`, ``mole-jax sweep --verify``) finds each, ``--resume`` redoes exactly
-those chunks, and the repaired result equals the uninterrupted one. A store of an older
-mole_jax (no checksums) still resumes, checked for readability; each chunk's files and
-folders are synced before its flag.
+those chunks, and the repaired result equals the uninterrupted one. A store of another
+layout (format) is refused; each chunk's files and folders are synced before its flag.
 
 The sweeps are `test_store`'s (one structure, chunks of two), so one compiled chunk
 function serves them all.
@@ -11,9 +10,11 @@ function serves them all.
 
 import json
 import os
+import re
 import warnings
 
 import numpy as np
+import pytest
 import xarray as xr
 from test_store import BASE, CHUNK, GRID, NUM_SAVE, _file, _same, _Steps
 
@@ -59,7 +60,7 @@ def test_verify_finds_each_fault_and_resume_repairs_them(tmp_path):
     path = tmp_path / "sweep.zarr"
     uninterrupted = sw.run(store=path).load()
     clean = _sweep.verify_store(path)
-    assert clean.clean and clean.checksums and clean.verified == list(range(sw.num_chunks))
+    assert clean.clean and clean.verified == list(range(sw.num_chunks))
     named = _inject(path)
 
     check = _sweep.verify_store(path)
@@ -80,6 +81,7 @@ def test_verify_finds_each_fault_and_resume_repairs_them(tmp_path):
     assert _sweep.verify_store(path).clean
 
 
+@pytest.mark.slow
 def test_verify_and_resume_on_the_command_line(tmp_path, capsys):
     f = _file(tmp_path, GRID)
     out = tmp_path / "out"
@@ -120,47 +122,25 @@ def test_verify_and_resume_on_the_command_line(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "holds no sweep store" in err, err
 
 
-def test_a_store_without_checksums_resumes(tmp_path):
-    """A store of an older mole_jax (no checksum records): the chunks flagged done are
-    checked for readability (a file cut short, a member with no status) and resumed."""
+def test_a_store_of_another_format_is_refused(tmp_path):
+    """A store whose recorded layout is not this mole_jax's (`FORMAT`) is neither verified
+    nor resumed: one error naming the store and both formats."""
     import zarr
 
     sw = _prepared()
     path = tmp_path / "sweep.zarr"
-    uninterrupted = sw.run(store=path).load()
-    for f in (path / _store.CHECKSUMS).iterdir():
-        f.unlink()
-    (path / _store.CHECKSUMS).rmdir()
+    sw.run(store=path)
     g = zarr.open_group(path, mode="r+", use_consolidated=False)
     info = json.loads(g.attrs[_store._INFO])
     g.attrs[_store._INFO] = json.dumps({**info, "format": 1})
     with warnings.catch_warnings():  # zarr's note that consolidation is not in its spec
         warnings.simplefilter("ignore", zarr.errors.ZarrUserWarning)
         zarr.consolidate_metadata(path)
-    cut = path / "x" / "c.0.0"
-    cut.write_bytes(cut.read_bytes()[:-8])
-    (path / "status" / "c.2").unlink()
-
-    check = _sweep.verify_store(path)
-    assert not check.checksums
-    assert sorted(check.corrupt) == [0, 2] and check.verified == [1, 3, 4], check.corrupt
-    assert "x, chunk 0: unreadable" in check.corrupt[0]
-    assert "status, chunk 2: no status" in check.corrupt[2]
-    meter = _Messages()
-    resumed = sw.run(meter, store=path, resume=True)
-    assert meter.steps == [4, 5]  # chunks 0 and 2 ran again
-    assert any("readability only" in m for m in meter.messages), meter.messages
-    _same(resumed, uninterrupted)
-    assert _sweep.verify_store(path).clean
-
-
-class _Messages(_Steps):
-    def __init__(self):
-        super().__init__()
-        self.messages = []
-
-    def message(self, text):
-        self.messages.append(text)
+    refused = f"{path} is a sweep store of format 1; this mole_jax reads format 2"
+    with pytest.raises(_sweep.StoreError, match=re.escape(refused)):
+        _sweep.verify_store(path)
+    with pytest.raises(_sweep.StoreError, match=re.escape(refused)):
+        sw.run(store=path, resume=True)
 
 
 def test_each_chunk_is_synced_before_its_flag(tmp_path, monkeypatch):

@@ -62,6 +62,7 @@ def _close(a, b, rel=1e-6):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_dataset_layout(grid):
     assert grid["x"].dims == ("plan.radius", "plan.speed", "progress")
     assert grid.sizes == {"plan.radius": 3, "plan.speed": 2, "progress": NUM_SAVE}
@@ -96,6 +97,7 @@ def test_dataset_layout(grid):
     np.testing.assert_allclose(grid["t"].values, dur[..., None] * grid["progress"].values)
 
 
+@pytest.mark.slow
 def test_members_equal_single_runs():
     """Every member of a grid (different durations) equals `simulate` + `outputs` of its
     own configuration. At tight tolerances: at the default rtol = 1e-6 a member's adaptive
@@ -115,7 +117,7 @@ def test_members_equal_single_runs():
             member = ds.isel({"plan.radius": i, "plan.speed": j})
             for c in (*mole_jax.TRAJECTORY_COLUMNS, *mole_jax.EXTRA_COLUMNS):
                 _close(member[c].values, single[c], rel=1e-6)
-            m = _sweep.member_metrics(single)
+            m = mole_jax._run.metrics(single)  # as summary.json reports it
             for k in ("max_Rc_over_R", "max_F_over_P", "rms_error", "final_theta", "max_P"):
                 assert float(member[k]) == pytest.approx(m[k], rel=1e-6), k
             assert float(member["total_work"]) == pytest.approx(m["work"], rel=1e-9)
@@ -230,6 +232,7 @@ class _Recorder(mole_jax.AbstractProgressMeter):
         self.events.append(("message", text))
 
 
+@pytest.mark.slow
 def test_two_cpu_devices_equal_one(grid, tmp_path):
     # mole_jax gives this process one CPU device per core: the other count runs in a
     # subprocess (the device count is fixed when JAX starts).
@@ -241,6 +244,7 @@ def test_two_cpu_devices_equal_one(grid, tmp_path):
         jax.config.update("jax_enable_x64", True)
         jax.config.update("jax_numpy_dtype_promotion", "strict")
         import numpy as np, mole_jax
+        mole_jax.setup()
         assert len(jax.devices()) == {other}, jax.devices()
         ds = mole_jax.sweep({{}}, {{"plan.radius": {RADII}, "plan.speed": {SPEEDS}}},
                             num_save={NUM_SAVE}, chunk_size={CHUNK})
@@ -293,6 +297,7 @@ def test_force_ratio_rises_with_speed(speeds):
     assert set(speeds["status"].values) == {"ok"}
 
 
+@pytest.mark.slow
 def test_rotation_centre_ab1_smallest_ab4_largest():
     """Section 4.3.2 / Fig. 18 (lateral actuation, l_F = b): a/b = 1 gives the smallest
     peak Rc/R of {0.25, 1, 4} and a/b = 4 the largest (reproduced)."""
@@ -307,6 +312,7 @@ def test_rotation_centre_ab1_smallest_ab4_largest():
     assert set(ds["status"].values) == {"ok"}
 
 
+@pytest.mark.slow
 def test_formations_fig20_uniform_and_layered():
     """Fig. 20. Uniform soils: stiffer -> larger max Rc/R ("more elongated", reproduced).
     Layered 1:100:1: pins what the model does: its max Rc/R lies between the uniform 50 and
@@ -342,6 +348,7 @@ def linear():
     return slopes, ratios
 
 
+@pytest.mark.slow
 def test_formations_fig21_linear_slopes(linear):
     """Fig. 21: pins the model. Steeper stiffness gradients make the attitude follow the
     plan less closely on the arc (larger |theta - theta_ref|) and raise max Rc/R and F/P;
@@ -379,6 +386,7 @@ def _write(tmp_path, text, name="sweep.toml"):
     return p
 
 
+@pytest.mark.slow
 def test_cli_sweep_writes_dataset_csv_and_plots(tmp_path, capsys):
     _write(
         tmp_path,
@@ -495,3 +503,11 @@ def test_sweep_function_takes_order_and_dask_options():
         mole_jax.sweep(FAST, {"plan.radius": [30.0, 300.0]}, scheduler="tcp://127.0.0.1:1")
     with pytest.raises(ValueError, match="order must be one of"):
         mole_jax.sweep(FAST, {"plan.radius": [30.0, 300.0]}, order="random")
+
+
+def test_a_base_file_s_error_names_the_file(tmp_path):
+    base = tmp_path / "base.toml"
+    base.write_text("[plan]\nsped = 0.01\n")
+    with pytest.raises(mole_jax.SweepError) as e:
+        mole_jax.sweep(base, {"plan.radius": [10.0, 20.0]})
+    assert str(e.value).startswith(f"{base}: unknown key plan.sped")

@@ -13,6 +13,9 @@ import scipy.integrate
 import mole_jax as mj
 from mole_jax import testset
 
+#: Compiles or runs long: left out of the quick tier (tests/conftest.py).
+pytestmark = pytest.mark.slow
+
 
 def _solve(problem, solver, rtol, max_steps=20_000, saveat=None):
     return diffrax.diffeqsolve(

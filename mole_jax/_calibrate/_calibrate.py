@@ -10,14 +10,14 @@ import pathlib
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
-from .._errors import ConfigError
 from .._progress import AbstractProgressMeter, QuietProgressMeter, progress_meter
 from .._simulate import SimulationError
-from ._checks import check_choice, check_integer, check_positive
-from ._convergence import Convergence, confirm
+from ._checks import check_integer, check_positive
+from ._convergence import confirm
 from ._lm import (
     Evaluation,
     LeastSquares,
@@ -25,65 +25,60 @@ from ._lm import (
     gn_decrement,
     levenberg_marquardt,
 )
-from ._multistart import optima, starting_points
-from ._optimisers import (
-    DEFAULT_LEARNING_RATE,
+from ._multistart import starting_points
+from ._optimisers import Fit, Point, gradient_source, make_optimiser, optimise
+from ._options import (
+    LBFGS,
     OPTIMIZERS,
-    SCHEDULES,
-    Fit,
-    Point,
-    make_optimiser,
-    optimise,
+    Adam,
+    LevenbergMarquardt,
+    MultiStart,
+    OptionError,
+    ProfileLikelihood,
+    Robust,
+    check_option,
 )
 from ._outliers import EFFICIENCY_CONSTANT, OUTLIER_THRESHOLD, find_outliers, robust_sigma
-from ._parameters import by_key, parse_key
-from ._problem import LOSSES, CalibrationProblem, build_problem
+from ._problem import CalibrationProblem, build_problem
 from ._profile import (
-    PROFILE_RANGE,
-    grid as profile_grid,
-    summarise as summarise_profile,
+    poorly_determined,
+    profile_warnings,
+    profiled_names,
+    run_profiles,
 )
-from ._references import CHANNEL_UNITS, CHANNELS, Reference
+from ._references import Reference
 from ._result import CalibrationResult
-from ._statistics import (
-    RELATIVE_ERROR_WARN,
-    Statistics,
-    bound_warnings,
-    residual_sigma,
-    rms,
-    statistics,
+from ._result_build import (
+    delta_report,
+    fit_result,
+    fit_settings,
+    multistart_report,
+    outlier_warnings,
+    sensor_report,
 )
+from ._statistics import Statistics, bound_warnings, statistics
 
-#: ``profile`` values that name a rule rather than keys.
-PROFILE_RULES = ("poor", "all", "none")
+Solver = LevenbergMarquardt | LBFGS | Adam
+#: Multi-start fits of up to this many starts evaluate them one at a time on the program
+#: of one point; more starts compile the program of their batch.
+ONE_POINT_STARTS = 16
 
 
 def calibrate(
     references: Sequence[Reference],
     parameters: Sequence[str],
     *,
-    optimizer: str = "lm",
-    steps: int = 500,
-    learning_rate: float | None = None,
-    schedule: str = "cosine",
-    loss: str = "l2",
-    robust_scale: float = 0.1,
-    robust: bool = False,
-    outlier_threshold: float = OUTLIER_THRESHOLD,
+    solver: Solver = LevenbergMarquardt(),  # noqa: B008 (immutable)
+    robust: Robust | None = None,
+    multistart: MultiStart | None = None,
+    profile: ProfileLikelihood | None = ProfileLikelihood(),  # noqa: B008 (immutable)
     transform: str | dict = "log",
     bounds: dict | None = None,
     frozen: Sequence[str] = (),
-    starts: int = 1,
-    start_spread: float = 10.0,
-    seed: int = 0,
-    profile: str | Sequence[str] = "poor",
-    profile_points: int = 9,
-    profile_range: float = PROFILE_RANGE,
-    ftol: float = 1e-8,
-    gtol: float = 1e-6,
-    patience: int = 5,
+    outlier_threshold: float = OUTLIER_THRESHOLD,
     checkpoints: int | None = None,
     progress: bool | AbstractProgressMeter | Callable = True,
+    on_fit: Callable[[CalibrationResult], None] | None = None,
 ) -> CalibrationResult:
     """Fit `parameters` (dotted keys, `FITTABLE`) to `references` jointly.
 
@@ -91,34 +86,29 @@ def calibrate(
 
     - `references`: `Reference` objects (each its own run configuration and data).
     - `parameters`: keys; a list key fits every component, ``"control.kp[1]"`` one.
-    - `optimizer`: ``"lm"`` (default: Levenberg-Marquardt on the forward-mode Jacobian,
-      `_lm`), ``"adam"`` or ``"lbfgs"`` (on the reverse-mode gradient).
-    - `steps`: the step budget (optimizer iterations; 0 only evaluates the start).
-    - `learning_rate`: adam's initial rate in ``u`` (default 0.05); L-BFGS's first trial
-      step (default 1); unused by ``"lm"``.
-    - `schedule`: adam's decay, ``"cosine"`` (default), ``"exponential"``, ``"constant"``.
-    - `loss`: ``"l2"``, ``"huber"`` or ``"cauchy"``; `robust_scale` is ``delta`` in
-      channel scales.
-    - `robust`: fit with Huber's loss (Cauchy's if `loss` is ``"cauchy"``) whose
-      ``delta`` is estimated from the residuals (MAD, `_outliers`), per reference and
-      channel; `robust_scale` is then unused. Needs ``"lm"``.
-    - `outlier_threshold`: samples whose residual exceeds this many robust standard
-      deviations are reported (`_outliers`).
+    - `solver`: the optimiser, with its step budget and convergence rule:
+      `LevenbergMarquardt` (default: on the forward-mode Jacobian, `_lm`), `LBFGS` or
+      `Adam` (on the reverse-mode gradient).
+    - `robust`: a `Robust` loss (Huber's or Cauchy's, its ``delta`` given or estimated
+      from the residuals by refits); None: least squares.
+    - `multistart`: fit from several starting points at once (`MultiStart`; the first
+      is the configured one); needs `LevenbergMarquardt`.
+    - `profile`: profile likelihoods (`ProfileLikelihood`; default: of the poorly
+      determined parameters); None: none.
     - `transform`: ``"log"`` or ``"softplus"``, or a dict by key.
     - `bounds`: ``{key: [lower, upper]}`` (natural units; upper may be ``inf``).
     - `frozen`: keys or components held at their starting value.
-    - `starts`: fit from this many starting points at once (`_multistart`; the first is
-      the configured one), ``start_spread`` the factor around unbounded starts, `seed`
-      the draws'. Needs ``"lm"``.
-    - `profile`: profile likelihoods (`_profile`) of ``"poor"`` (default: the
-      parameters whose relative standard error exceeds 1 or is undetermined),
-      ``"all"``, ``"none"``, or a list of keys; `profile_points` grid values each,
-      within a factor `profile_range` (default 30) of the fitted value either way.
-    - `ftol`, `gtol`, `patience`: convergence criteria (`Convergence`).
-    - `checkpoints`: ``diffrax.RecursiveCheckpointAdjoint(checkpoints=...)``.
+    - `outlier_threshold`: samples whose residual exceeds this many robust standard
+      deviations are reported (`_outliers`).
+    - `checkpoints`: ``diffrax.RecursiveCheckpointAdjoint(checkpoints=...)`` of the
+      reverse-mode gradient (`LBFGS`, `Adam`).
     - `progress`: True (a text meter on stderr), False (quiet), an
       `AbstractProgressMeter`, or a callable ``f(step, loss, max |dL/du|)`` called after
       each accepted step.
+    - `on_fit`: called with the result of the fit and its statistics before the
+      profiles run (only where some will), their names in ``profiles_pending`` (the
+      command writes ``fit.json`` from it first). An exception it raises is recorded
+      (``analysis_errors["on_fit"]``) and the profiles still run.
 
     Raises `ConfigError` on bad input (before any compilation) and `SimulationError` if
     the run fails at the starting values. Once there is a fit, nothing after it raises:
@@ -127,118 +117,278 @@ def calibrate(
     ``analysis_errors`` and in the warnings, and everything else is returned.
     """
     start_time = time.perf_counter()
-    _check_options(optimizer, loss, schedule, steps, ftol, gtol, learning_rate, patience)
-    _check_extras(optimizer, robust, outlier_threshold, starts, start_spread, seed, profile,
-                  profile_points, profile_range)  # fmt: skip
+    opts = _Options(solver, robust, multistart, profile, outlier_threshold, checkpoints)
+    _check_options(opts)
     problem = build_problem(
-        references, parameters, loss=loss, robust_scale=robust_scale, transform=transform,
-        bounds=bounds, frozen=frozen, checkpoints=checkpoints,
-    )  # fmt: skip
-    profiled = _profiled_names(profile, problem)
+        references,
+        parameters,
+        robust=robust,
+        transform=transform,
+        bounds=bounds,
+        frozen=frozen,
+        checkpoints=checkpoints,
+    )
+    profiled = profiled_names(profile, problem)
     meter, callback = _meter(progress)
-    rule = Convergence(ftol=ftol, gtol=gtol, patience=patience)
-    what = f"({len(problem.refs)} reference(s), {len(problem.free)} parameter(s))"
-    lsq = LeastSquares(problem.row_weights(), loss, robust_scale)
-    multistart = None
     failures = _Failures(meter)
-    if optimizer == "lm":
-        p_starts = starting_points(problem.free, problem.p0, starts, start_spread, seed)
-        u_starts = np.stack([problem.to_transformed(p) for p in p_starts])
-        with meter.phase(f"compiling the residuals and their Jacobian {what}"):
-            first = problem.evaluate(u_starts)
-        _check_start(bool(first.ok[0]))
-        trace, lsq, rounds, earlier = _lm_fits(problem, u_starts, first, lsq, robust, steps,
-                                               rule, meter, callback)  # fmt: skip
-        best = _best(trace) if starts > 1 else 0
-        fit = _lm_fit(trace, best, steps, earlier)
-        evaluations = sum(t.evaluations for t in (*earlier, trace)) + 1 + rounds
-        start, final = first.member(0), trace.evaluation.member(best)
-        lr0 = None
-        if starts > 1:
-            multistart = failures.run(
-                "multistart", lambda: _multistart_report(problem, trace, p_starts, best, lsq)
-            )
+    if isinstance(solver, LevenbergMarquardt):
+        found = _fit_lm(problem, solver, robust, multistart, meter, callback, failures)
     else:
-        evaluate = _Counted(problem.loss_and_grad)
-        with meter.phase(f"compiling the loss and its gradient {what}"):
-            value, grad, good = evaluate(problem.u0)
-        _check_start(good)
-        lr0 = learning_rate or DEFAULT_LEARNING_RATE[optimizer]
-        opt = make_optimiser(optimizer, evaluate, lr0, schedule, steps, rule)
-        fit = optimise(opt, Point(problem.u0.copy(), value, grad), steps, rule, meter, callback)
-        with meter.phase("Gauss-Newton statistics (forward-mode Jacobian through the solve)"):
-            # Two calls of one point each: the program a Levenberg-Marquardt fit uses.
-            start, final = problem.evaluate(problem.u0), problem.evaluate(fit.point.u)
-        evaluations = evaluate.calls
-    p_fit = problem.to_natural(fit.point.u)
-    # From here on the fit exists: every analysis of it is isolated (`_Failures`), so
-    # that one failing (a stiff solve, a non-finite Jacobian) leaves the others and the
-    # fit reported.
-    res, preds = final.res[0], [x[0] for x in final.preds]
-    t_fit = time.perf_counter()
-    with meter.phase("statistics (Gauss-Newton covariance, identifiability) and outliers"):
-        stats = failures.run("statistics", lambda: _fit_statistics(problem, final, lsq, p_fit))
-        outliers = failures.run(
-            "outliers", lambda: find_outliers(res, preds, problem.refs, outlier_threshold)
-        ) or []  # fmt: skip
-    if stats is None:
-        stats = _no_statistics(len(problem.names))
-    converged, overturned = confirm(fit.converged, fit.reason, stats.decrement)
-    t_stats = time.perf_counter()
-    if "statistics" in failures.errors:
-        if profiled:
-            failures.skip("profiles", "not run: they need the statistics, which failed")
+        found = _fit_gradient(problem, solver, meter, callback)
+    times = [start_time, time.perf_counter()]
+    stats, outliers, verdict = _analyse(problem, found, outlier_threshold, meter, failures)
+    times.append(time.perf_counter())
+    if "statistics" in failures.errors and profiled:
+        failures.skip("profiles", "not run: they need the statistics, which failed")
         profiled = []
     elif profiled == "poor":
-        profiled = _poorly_determined(problem, stats)
-    profiles = _profiles(problem, final, fit.point.u, p_fit, stats, profiled, profile_points,
-                         profile_range, steps, rule, meter, failures)  # fmt: skip
-    t_profiles = time.perf_counter()
-    warnings = [*problem.warnings, *fit.warnings, *stats.warnings, *overturned,
-                *bound_warnings(problem.free, p_fit), *_outlier_warnings(outliers, robust,
-                                                                         outlier_threshold),
-                *_profile_warnings(profiles)]  # fmt: skip
-    settings = _settings(problem, optimizer=optimizer, step_budget=steps, learning_rate=lr0,
-                         schedule=schedule if optimizer == "adam" else None, loss=lsq.loss,
-                         robust_scale=None if robust else robust_scale, robust=robust,
-                         outlier_threshold=outlier_threshold, starts=starts,
-                         start_spread=start_spread if starts > 1 else None,
-                         seed=seed if starts > 1 else None, profile=profile,
-                         profile_points=profile_points, profile_range=profile_range,
-                         ftol=ftol, gtol=gtol,
-                         patience=patience, checkpoints=checkpoints)  # fmt: skip
-    if robust:
-        settings["robust_delta"] = _delta_report(problem, lsq.delta)
+        profiled = poorly_determined(problem, stats)
+    if profiled and on_fit is not None:
+        failures.run(
+            "on_fit",
+            lambda: on_fit(
+                _assemble(
+                    problem,
+                    parameters,
+                    opts,
+                    found,
+                    stats,
+                    outliers,
+                    verdict,
+                    [],
+                    failures,
+                    times,
+                    pending=profiled,
+                )
+            ),
+        )
+        # Its time is its own phase, not the profiles'.
+        times.append(time.perf_counter())
+    u_fit = found.fit.point.u
+    profiles = run_profiles(
+        problem,
+        found.final,
+        u_fit,
+        problem.to_natural(u_fit),
+        stats,
+        profiled,
+        profile,
+        solver,
+        meter,
+        failures,
+    )
+    times.append(time.perf_counter())
+    return _assemble(
+        problem, parameters, opts, found, stats, outliers, verdict, profiles, failures, times
+    )
+
+
+class _Options(NamedTuple):
+    """`calibrate`'s option objects and numbers, as given."""
+
+    solver: Solver
+    robust: Robust | None
+    multistart: MultiStart | None
+    profile: ProfileLikelihood | None
+    outlier_threshold: float
+    checkpoints: int | None
+
+
+def _assemble(
+    problem,
+    parameters,
+    opts: _Options,
+    found,
+    stats,
+    outliers,
+    verdict,
+    profiles,
+    failures,
+    times,
+    pending=(),
+) -> CalibrationResult:
+    """The result: warnings of every part, settings, the analyses and the phases' wall
+    times (`_phases`)."""
+    converged, overturned = verdict
+    p_fit = problem.to_natural(found.fit.point.u)
+    warnings = [
+        *problem.warnings,
+        *found.fit.warnings,
+        *stats.warnings,
+        *overturned,
+        *bound_warnings(problem.free, p_fit),
+        *outlier_warnings(outliers, opts.robust is not None, opts.outlier_threshold),
+        *profile_warnings(profiles),
+    ]
+    settings = fit_settings(problem, opts, found.lsq)
+    if opts.robust is not None and opts.robust.scale is None:
+        settings["robust_delta"] = delta_report(problem, found.lsq.delta)
     extras = {
         "outliers": outliers,
         "jump_samples": [{"reference": r.name, **e} for r in problem.refs for e in r.jump_samples],
-        "multistart": multistart,
+        "multistart": found.multistart,
         "profiles": profiles,
-        "sensor": failures.run("sensor", lambda: _sensor_report(problem, p_fit, stats)) or {},
+        "profiles_pending": list(pending),
+        "sensor": failures.run("sensor", lambda: sensor_report(problem, p_fit, stats)) or {},
+        "analysis_errors": dict(failures.errors),
+        "phase_wall_s": _phases(times, pending),
     }
-    extras["analysis_errors"] = dict(failures.errors)
-    extras["phase_wall_s"] = {"fit": t_fit - start_time, "statistics": t_stats - t_fit,
-                              "profiles": t_profiles - t_stats}  # fmt: skip
-    warnings += failures.warnings()
-    preds0 = [x[0] for x in start.preds]
-    return _result(problem, parameters, fit, stats, p_fit, (preds0, preds),
-                   converged=converged, warnings=warnings, evaluations=evaluations,
-                   settings=settings, wall_time_s=time.perf_counter() - start_time,
-                   extras=extras)  # fmt: skip
+    return fit_result(
+        problem,
+        parameters,
+        found,
+        stats,
+        p_fit,
+        converged=converged,
+        warnings=warnings + failures.warnings(),
+        settings=settings,
+        wall_time_s=time.perf_counter() - times[0],
+        extras=extras,
+    )
 
 
-def _lm_fits(problem, u_starts, first, lsq, robust, steps, rule, meter, callback):
-    """The Levenberg-Marquardt fit(s); with `robust`, refits with a robust loss whose
-    delta follows the residuals' MAD until it settles (`_outliers`). Returns the trace,
-    the objective of the last fit, the extra evaluations of the refits' starts, and the
-    traces of the rounds before the last (the least-squares fit and earlier refits)."""
-    trace = levenberg_marquardt(problem.evaluate, u_starts, lsq, steps, rule, meter,
-                                first=first, callback=callback)  # fmt: skip
-    if not robust:
-        return trace, lsq, 0, []
+def _phases(times, pending) -> dict:
+    """Seconds per phase from ``times`` (start, fit done, statistics done, then either
+    profiles done, or ``on_fit`` done and profiles done; none after the statistics in
+    the result handed to ``on_fit``, whose profiles are ``pending``)."""
+    names = ["fit", "statistics"]
+    if not pending:
+        names += ["on_fit", "profiles"] if len(times) == 5 else ["profiles"]
+    return dict(zip(names, np.diff(times).tolist(), strict=True))
+
+
+class _Found(NamedTuple):
+    """What the optimiser found: the fit, the evaluations (residuals and Jacobian) at its
+    start and its end, the objective it ended with, the program calls, and the
+    multi-start report (None without one, or if it failed)."""
+
+    fit: Fit
+    start: Evaluation
+    final: Evaluation
+    lsq: LeastSquares
+    evaluations: int
+    multistart: dict | None = None
+
+
+def _describe(problem: CalibrationProblem) -> str:
+    return f"({len(problem.refs)} reference(s), {len(problem.free)} parameter(s))"
+
+
+def _fit_lm(
+    problem, solver: LevenbergMarquardt, robust, multistart, meter, callback, failures
+) -> _Found:
+    """The Levenberg-Marquardt fit, from one start or `multistart`'s."""
+    starts, spread, seed = (
+        (multistart.starts, multistart.spread, multistart.seed)
+        if multistart is not None
+        else (1, 10.0, 0)
+    )
+    p_starts = starting_points(problem.free, problem.p0, starts, spread, seed)
+    u_starts = np.stack([problem.to_transformed(p) for p in p_starts])
+    # A few starts run one after another on the program of one point (which the
+    # profiles use too) rather than compiling a program for their batch: its first
+    # compile costs several times the one-point program's, and a batch runs as long as
+    # its slowest member.
+    one_by_one = 1 < starts <= ONE_POINT_STARTS
+    how = f"; its {starts} starts one at a time on it" if one_by_one else ""
+    with meter.phase(f"compiling the residuals and their Jacobian {_describe(problem)}{how}"):
+        first = (
+            evaluate_one_at_a_time(problem.evaluate, u_starts)
+            if one_by_one
+            else problem.evaluate(u_starts)
+        )
+    _check_start(bool(first.ok[0]))
+    lsq = _least_squares(problem, robust)
+    trace, lsq, earlier = _lm_fits(
+        problem, u_starts, first, lsq, robust, solver, meter, callback, one_by_one
+    )
+    best = _best(trace) if starts > 1 else 0
+    fit = _lm_fit(trace, best, solver.steps, earlier)
+    evaluations = sum(t.evaluations for t in (*earlier, trace)) + 1
+    report = None
+    if starts > 1:
+        report = failures.run(
+            "multistart", lambda: multistart_report(problem, trace, p_starts, best, lsq)
+        )
+    return _Found(fit, first.member(0), trace.evaluation.member(best), lsq, evaluations, report)
+
+
+def _fit_gradient(problem, solver: LBFGS | Adam, meter, callback) -> _Found:
+    """The L-BFGS or Adam fit on the compiled loss and gradient, then the Jacobian at its
+    start and end for the statistics."""
+    source, hessian = gradient_source(solver, problem)
+    evaluate = _Counted(source)
+    with meter.phase(f"compiling the loss and its gradient {_describe(problem)}"):
+        value, grad, good = evaluate(problem.u0)
+    _check_start(good)
+    opt = make_optimiser(solver, evaluate, hessian)
+    fit = optimise(
+        opt,
+        Point(problem.u0.copy(), value, grad),
+        solver.steps,
+        solver.convergence,
+        meter,
+        callback,
+    )
+    with meter.phase("Gauss-Newton statistics (forward-mode Jacobian through the solve)"):
+        # Two calls of one point each: the program a Levenberg-Marquardt fit uses.
+        start, final = problem.evaluate(problem.u0), problem.evaluate(fit.point.u)
+    o = problem.objective
+    lsq = LeastSquares(problem.row_weights(), o.loss, float(o.delta))
+    return _Found(fit, start, final, lsq, evaluate.calls)
+
+
+def _least_squares(problem, robust: Robust | None) -> LeastSquares:
+    """The first fit's objective: least squares, or `robust`'s loss with its given
+    scale (an estimated one starts from least squares, `_lm_fits`)."""
+    if robust is None or robust.scale is None:
+        return LeastSquares(problem.row_weights())
+    return LeastSquares(problem.row_weights(), robust.loss, robust.scale)
+
+
+def _analyse(problem, found: _Found, threshold, meter, failures):
+    """The statistics and outliers at the fit, each isolated; and the verdict, checked
+    against the Gauss-Newton decrement (`confirm`: converged, and the warning if it was
+    overturned)."""
+    final, lsq = found.final, found.lsq
+    p_fit = problem.to_natural(found.fit.point.u)
+    res, preds = final.res[0], [x[0] for x in final.preds]
+    with meter.phase("statistics (Gauss-Newton covariance, identifiability) and outliers"):
+        stats = failures.run("statistics", lambda: _fit_statistics(problem, final, lsq, p_fit))
+        outliers = (
+            failures.run("outliers", lambda: find_outliers(res, preds, problem.refs, threshold))
+            or []
+        )
+    if stats is None:
+        stats = _no_statistics(len(problem.names))
+    return stats, outliers, confirm(found.fit.converged, found.fit.reason, stats.decrement)
+
+
+def _lm_fits(problem, u_starts, first, lsq, robust, solver, meter, callback, one_by_one=False):
+    """The Levenberg-Marquardt fit(s); with an estimated `Robust` scale, refits with the
+    robust loss whose delta follows the residuals' MAD until it settles (`_outliers`).
+    ``one_by_one``: the members are evaluated one at a time on the program of one point.
+    Returns the trace, the objective of the last fit and the traces of the rounds before
+    the last (the least-squares fit and earlier refits)."""
+    steps, rule = solver.steps, solver.convergence
+    single = problem.evaluate if one_by_one else None
+    trace = levenberg_marquardt(
+        problem.evaluate,
+        u_starts,
+        lsq,
+        steps,
+        rule,
+        meter,
+        first=first,
+        callback=callback,
+        single=single,
+        one_at_a_time=one_by_one,
+    )
+    if robust is None or robust.scale is not None:
+        return trace, lsq, []
     earlier = []
-    kind = lsq.loss if lsq.loss in EFFICIENCY_CONSTANT else "huber"
-    delta, rounds = None, 0
+    kind = robust.loss
+    delta = None
     for _ in range(4):
         best = _best(trace)
         sigma = robust_sigma(trace.evaluation.res[best], problem.refs)
@@ -248,103 +398,51 @@ def _lm_fits(problem, u_starts, first, lsq, robust, steps, rule, meter, callback
         delta = new
         lsq = dataclasses.replace(lsq, loss=kind, delta=delta)
         earlier.append(trace)
-        trace = levenberg_marquardt(problem.evaluate, trace.u, lsq, steps, rule, meter,
-                                    label="optimising (robust refit)", first=trace.evaluation,
-                                    callback=callback)  # fmt: skip
-    return trace, lsq, rounds, earlier
+        trace = levenberg_marquardt(
+            problem.evaluate,
+            trace.u,
+            lsq,
+            steps,
+            rule,
+            meter,
+            label="optimising (robust refit)",
+            first=trace.evaluation,
+            callback=callback,
+            single=single,
+            one_at_a_time=one_by_one,
+        )
+    return trace, lsq, earlier
+
+
+def _check_options(opts: _Options) -> None:
+    """The option objects' types, and which need `LevenbergMarquardt`."""
+    solver, robust, multistart, profile, outlier_threshold, checkpoints = opts
+    check_option("solver", solver, list(OPTIMIZERS.values()), optional=False)
+    check_option("robust", robust, [Robust], optional=True)
+    check_option("multistart", multistart, [MultiStart], optional=True)
+    check_option("profile", profile, [ProfileLikelihood], optional=True)
+    check_positive("outlier_threshold", outlier_threshold, finite=True)
+    if checkpoints is not None:
+        check_integer("checkpoints", checkpoints, minimum=1)
+    if isinstance(solver, LevenbergMarquardt):
+        return
+    name = type(solver).__name__
+    if robust is not None and robust.scale is None:
+        raise OptionError(
+            "Robust",
+            "scale",
+            "None (estimated by refits) needs solver = "
+            f"LevenbergMarquardt(...), got {name}; give a scale",
+        )
+    if multistart is not None and multistart.starts > 1:
+        raise OptionError(
+            "MultiStart", "starts", f"> 1 needs solver = LevenbergMarquardt(...), got {name}"
+        )
 
 
 def _best(trace) -> int:
     ok = trace.feasible & trace.evaluation.ok & np.isfinite(trace.value)
     return int(np.argmin(np.where(ok, trace.value, np.inf)))
-
-
-def _multistart_report(problem, trace, p_starts, best, lsq) -> dict:
-    ok = trace.feasible & trace.evaluation.ok & np.isfinite(trace.value)
-    params = np.stack([problem.to_natural(u) for u in trace.u])
-    h, _ = lsq.model(trace.evaluation.res, trace.evaluation.jac)
-    found = optima(trace.value, ok, trace.converged, params, problem.names, trace.u, h)
-    return {
-        "starts": int(len(trace.value)),
-        "best_start": best,
-        "reached_best": found[0]["starts"] if found else 0,
-        "failed": int(np.sum(~ok)),
-        "optima": found,
-        "starting_points": [
-            dict(zip(problem.names, map(float, p), strict=True)) for p in p_starts
-        ],  # fmt: skip
-        "final_loss": [float(v) if np.isfinite(v) else None for v in trace.value],
-    }
-
-
-def _profiled_names(profile, problem: CalibrationProblem):
-    """The component names to profile, or ``"poor"`` (decided after the fit)."""
-    if isinstance(profile, str):
-        if profile == "none":
-            return []
-        if profile == "all":
-            return [c.name for c in problem.free if not c.signed]
-        return "poor"
-    names = []
-    for spec in profile:
-        hits = [c.name for c in problem.free if not c.signed and c.matches(spec)]
-        if not hits:
-            raise ConfigError(f"profile: {spec} is not among the fitted (free) parameters")
-        names += [n for n in hits if n not in names]
-    return names
-
-
-def _poorly_determined(problem, stats: Statistics) -> list[str]:
-    rows = zip(problem.free, stats.errors, stats.relative, strict=True)
-    return [c.name for c, e, v in rows
-            if not c.signed and (e is None or v > RELATIVE_ERROR_WARN)]  # fmt: skip
-
-
-def _profiles(problem, final: Evaluation, u_fit, p_fit, stats, names, points, max_factor,
-              steps, rule, meter, failures) -> list[dict]:  # fmt: skip
-    """Each named parameter's profile likelihood: one batched fit per parameter, each
-    isolated (a failed one is recorded in ``failures`` and left out). Where the fit's
-    program of one point is compiled and the batch's is not, the grid points are
-    evaluated one at a time on the fit's (a second program would compile as long as the
-    fit's, and its batch runs as long as its slowest member)."""
-
-    def one(name):
-        sigma = residual_sigma(final.res[0], problem.refs, problem.counts, len(problem.names))
-        weights = np.where(problem.row_weights() > 0, 1.0 / sigma**2, 0.0)
-        chi2 = LeastSquares(weights)
-        chi2_fit = float(chi2.value(final.res)[0])
-        jq = final.jac_log[0]
-        h = jq.T @ (jq * weights[:, None])  # Gauss-Newton Hessian in q (log p)
-        q_fit = problem.coordinates(u_fit)[0]
-        j = problem.names.index(name)
-        c = problem.free[j]
-        sd = stats.relative[j] if stats.errors[j] is not None else None
-        values = profile_grid(float(p_fit[j]), sd, c.lo, c.hi, points, max_factor)
-        u_grid = np.stack([_conditional_start(problem, h, q_fit, j, v) for v in values])
-        held = np.zeros(u_grid.shape, bool)
-        held[:, j] = True
-        # Where the fit compiled the program for one point, the profile's tail uses it.
-        single = problem.evaluate if 1 in problem.batches else None
-        n = len(values)
-        one_by_one = single is not None and n not in problem.batches
-        if one_by_one:
-            with meter.phase(f"profile of {name}: its {n} grid starts, one at a time on the "
-                             "fit's program"):  # fmt: skip
-                first = evaluate_one_at_a_time(single, u_grid)
-        else:
-            # Its own line: the first profile's batch program compiles here.
-            new = "" if n in problem.batches else f" (the program for a batch of {n} compiles)"
-            with meter.phase(f"profile of {name}: its {n} grid starts{new}"):
-                first = problem.evaluate(u_grid)
-        trace = levenberg_marquardt(problem.evaluate, u_grid, dataclasses.replace(chi2, held=held),
-                                    steps, rule, meter, label=f"profile of {name}",
-                                    first=first, single=single,
-                                    one_at_a_time=one_by_one)  # fmt: skip
-        ok = trace.feasible & trace.evaluation.ok & np.isfinite(trace.value)
-        return summarise_profile(name, values, trace.value, ok, float(p_fit[j]), sd, chi2_fit)
-
-    found = [failures.run(f"profile of {name}", lambda n=name: one(n)) for name in names]
-    return [pr for pr in found if pr is not None]
 
 
 class _Failures:
@@ -365,12 +463,15 @@ class _Failures:
 
     def skip(self, name: str, reason: str) -> None:
         self.errors[name] = reason
-        self.meter.message(f"warning: {name} failed ({reason}); the fit and the other "
-                           "results are kept")  # fmt: skip
+        self.meter.message(
+            f"warning: {name} failed ({reason}); the fit and the other results are kept"
+        )
 
     def warnings(self) -> list[str]:
-        return [f"{name} failed, and is not in this result: {reason} (analysis_errors)"
-                for name, reason in self.errors.items()]  # fmt: skip
+        return [
+            f"{name} failed, and is not in this result: {reason} (analysis_errors)"
+            for name, reason in self.errors.items()
+        ]
 
 
 def failure_reason(e: BaseException) -> str:
@@ -397,116 +498,31 @@ def _fit_statistics(problem, final: Evaluation, lsq: LeastSquares, p_fit) -> Sta
             f"values {dict(zip(problem.names, map(float, p_fit), strict=True))}"
         )
     signed = [c.signed for c in problem.free]
-    stats = statistics(final.jac_log[0], final.res[0], problem.refs, problem.counts, lsq.loss,
-                       lsq.delta, p_fit, problem.names, signed)  # fmt: skip
+    stats = statistics(
+        final.jac_log[0],
+        final.res[0],
+        problem.refs,
+        problem.counts,
+        lsq.loss,
+        lsq.delta,
+        p_fit,
+        problem.names,
+        signed,
+    )
     h, g = lsq.model(final.res, final.jac)
     return stats._replace(decrement=float(gn_decrement(h, g, lsq.value(final.res))[0]))
 
 
 def _no_statistics(n: int) -> Statistics:
     """What stands for failed statistics: no errors, correlations or directions."""
-    return Statistics(errors=[None] * n, correlation=np.full((n, n), np.nan), directions=[],
-                      decrement=math.nan, warnings=[], relative=[math.inf] * n)  # fmt: skip
-
-
-def _conditional_start(problem, h, q_fit, j, value) -> np.ndarray:
-    """Where the profile's fit at ``p_j = value`` starts: the others moved as the
-    Gauss-Newton model says they compensate (``dq_o = -H_oo^+ H_oj dq_j``: along a
-    valley, the valley), kept inside their bounds."""
-    free = problem.free
-    q = q_fit.copy()
-    q[j] = value if free[j].signed else np.log(value)
-    others = np.array([k for k in range(len(free)) if k != j], dtype=int)
-    if others.size:
-        dq = (
-            -np.linalg.pinv(h[np.ix_(others, others)], rcond=1e-10)
-            @ h[others, j]
-            * (q[j] - q_fit[j])
-        )
-        q[others] += dq
-    p = np.array([q[k] if c.signed else np.exp(q[k]) for k, c in enumerate(free)])
-    for k, c in enumerate(free):
-        if k != j and math.isfinite(c.hi):
-            span = c.hi - c.lo
-            p[k] = min(max(p[k], c.lo + 1e-3 * span), c.hi - 1e-3 * span)
-        elif k != j:
-            p[k] = max(p[k], c.lo + 1e-3 * abs(p[k])) if not c.signed else p[k]
-    return problem.to_transformed(p)
-
-
-def _outlier_warnings(outliers, robust, threshold) -> list[str]:
-    if not outliers:
-        return []
-    shown = "; ".join(f"{o['reference']} t = {o['t']:g} s {o['channel']}: data {o['data']:.6g}, "
-                      f"model {o['model']:.6g} {o['unit']} ({o['z']:+.1f} sd)"
-                      for o in outliers[:5])  # fmt: skip
-    more = f" (and {len(outliers) - 5} more, in fit.json)" if len(outliers) > 5 else ""
-    advice = "" if robust else "; robust = true keeps them from pulling the fit"
-    return [f"{len(outliers)} outlier(s) beyond {threshold:g} robust standard deviations: "
-            f"{shown}{more}{advice}"]  # fmt: skip
-
-
-#: A profile whose minimum lies this far (chi2) below the fit's gets a warning.
-PROFILE_BELOW_FIT = 1.0
-
-
-def _profile_warnings(profiles) -> list[str]:
-    out = []
-    for pr in profiles:
-        lo, hi = pr["interval_95"]
-        below = pr.get("fit_delta_chi2", 0.0)
-        if below > PROFILE_BELOW_FIT:
-            out.append(
-                f"{pr['parameter']}: its profile reaches a chi2 {below:.3g} below the fit's, at "
-                f"{pr['profile_minimum']:.4g}: the noise model's optimum along it is not the "
-                "fitted value (the fit minimises the study's weighted loss); the interval is "
-                "the profile's"
-            )
-        bad = pr.get("infeasible") or []
-        if bad:
-            out.append(
-                f"{pr['parameter']}: {len(bad)} of the {len(pr['values'])} grid values of its "
-                f"profile could not be solved ({', '.join(f'{v:.4g}' for v in bad)}): left out "
-                "of the profile (infeasible)"
-            )
-        if lo is not None and hi is not None:
-            continue
-        side = {(True, False): "below", (False, True): "above"}.get(
-            (lo is None, hi is None), "on either side"
-        )
-        shown = [("open" if v is None else f"{v:.4g}") for v in (lo, hi)]
-        a, b = ("none" if v is None else f"{v:.4g}" for v in pr["explored"])
-        out.append(
-            f"{pr['parameter']}: the profile likelihood does not bound it {side} within "
-            f"[{a}, {b}] (95 % interval [{shown[0]}, {shown[1]}])"
-        )
-    return out
-
-
-def _delta_report(problem, delta) -> dict:
-    """The robust fit's delta per reference and channel, in channel units."""
-    out, offset = {}, 0
-    for r in problem.refs:
-        block = np.asarray(delta)[offset : offset + r.ts.size * 6].reshape(r.ts.size, 6)
-        out[r.name] = {c: float(block[0, CHANNELS.index(c)] * r.scale[CHANNELS.index(c)])
-                       for c in r.channels}  # fmt: skip
-        offset += r.ts.size * 6
-    return out
-
-
-def _sensor_report(problem, p_fit, stats) -> dict:
-    """The fitted time offsets (s) and channel biases (channel units), by reference."""
-    out: dict = {}
-    for c, v, e in zip(problem.free, p_fit, stats.errors, strict=True):
-        if not c.signed:
-            continue
-        entry = out.setdefault(problem.refs[c.reference].name, {})
-        item = {"value": float(v), "std_error": e}
-        if c.kind == "offset":
-            entry["offset"] = {**item, "unit": "s"}
-        else:
-            entry.setdefault("bias", {})[c.channel] = {**item, "unit": CHANNEL_UNITS[c.channel]}
-    return out
+    return Statistics(
+        errors=[None] * n,
+        correlation=np.full((n, n), np.nan),
+        directions=[],
+        decrement=math.nan,
+        warnings=[],
+        relative=[math.inf] * n,
+    )
 
 
 def _check_start(good: bool) -> None:
@@ -535,44 +551,6 @@ def _lm_fit(trace, b: int, steps: int, earlier=()) -> Fit:
     return Fit(point, history, converged, reason, taken, warnings)
 
 
-def _check_extras(optimizer, robust, threshold, starts, spread, seed, profile, points,
-                  max_factor):  # fmt: skip
-    if not isinstance(robust, bool):
-        raise ConfigError(f"robust must be true or false, got {robust!r}")
-    check_positive("outlier_threshold", threshold, finite=True)
-    check_integer("starts", starts, minimum=1)
-    check_positive("start_spread", spread, finite=True)
-    if not spread > 1:
-        raise ConfigError(f"start_spread must be a factor > 1, got {spread!r}")
-    check_integer("seed", seed, minimum=0)
-    check_integer("profile_points", points, minimum=3)
-    check_positive("profile_range", max_factor, finite=True)
-    if not max_factor > 1:
-        raise ConfigError(f"profile_range must be a factor > 1, got {max_factor!r}")
-    if isinstance(profile, str):
-        check_choice("profile", profile, PROFILE_RULES)
-    elif not all(isinstance(k, str) for k in profile):
-        raise ConfigError(f"profile must be one of {PROFILE_RULES} or a list of keys")
-    else:
-        for k in profile:
-            parse_key(k)
-    if optimizer != "lm" and (robust or starts > 1):
-        what = "robust = true" if robust else "starts > 1"
-        raise ConfigError(f"{what} needs optimizer = 'lm' (got {optimizer!r})")
-
-
-def _check_options(optimizer, loss, schedule, steps, ftol, gtol, learning_rate, patience):
-    check_choice("optimizer", optimizer, OPTIMIZERS)
-    check_choice("loss", loss, LOSSES)
-    check_choice("schedule", schedule, SCHEDULES)
-    check_integer("steps", steps, minimum=0)
-    check_positive("ftol", ftol)
-    check_positive("gtol", gtol)
-    if learning_rate is not None:
-        check_positive("learning_rate", learning_rate)
-    check_integer("patience", patience, minimum=1)
-
-
 def _meter(progress) -> tuple[AbstractProgressMeter, Callable | None]:
     """The progress meter, and the per-step callback where `progress` is one."""
     if isinstance(progress, AbstractProgressMeter):
@@ -591,61 +569,3 @@ class _Counted:
     def __call__(self, u):
         self.calls += 1
         return self.fn(u)
-
-
-def _settings(problem: CalibrationProblem, **options) -> dict:
-    """The fit's options as reported, with what the problem resolved."""
-    free, comps = problem.free, problem.components
-    return {
-        **options,
-        "transforms": dict(zip(problem.names, problem.objective.kinds, strict=True)),
-        "bounds": {
-            c.name: [c.lo if math.isfinite(c.lo) else None, c.hi if math.isfinite(c.hi) else None]
-            for c in free
-        },  # fmt: skip
-        "frozen": [c.name for c in comps if c.frozen],
-        "starting_values": {c.name: c.start for c in comps},
-        "scales": {
-            r.name: {c: float(r.scale[CHANNELS.index(c)]) for c in r.channels} for r in problem.refs
-        },
-    }
-
-
-def _result(problem: CalibrationProblem, parameters, fit: Fit, stats: Statistics, p_fit,
-            predictions, *, converged, warnings, evaluations, settings,
-            wall_time_s, extras) -> CalibrationResult:  # fmt: skip
-    """Values and errors by requested key, losses, RMS and curves before and after."""
-    comps, names = problem.components, problem.names
-    fitted = {n: float(v) for n, v in zip(names, p_fit, strict=True)}
-    errs = dict(zip(names, stats.errors, strict=True))
-
-    def relative(c):
-        return None if errs.get(c.name) is None else errs[c.name] / abs(fitted[c.name])
-
-    preds0, preds = predictions
-    return CalibrationResult(
-        parameters=by_key(parameters, comps, lambda c: fitted.get(c.name, c.start)),
-        std_error=by_key(parameters, comps, lambda c: errs.get(c.name)),
-        relative_std_error=by_key(parameters, comps, relative),
-        names=names, values=p_fit, errors=stats.errors, correlation=stats.correlation,
-        loss_initial=fit.history[0], loss_final=fit.point.value, loss_history=fit.history,
-        converged=bool(converged), stop_reason=fit.reason,
-        gauss_newton_decrement=stats.decrement, steps=fit.steps, evaluations=evaluations,
-        warnings=warnings, rms_before=rms(problem.refs, preds0),
-        rms_after=rms(problem.refs, preds), identifiability=stats.directions,
-        settings=settings, wall_time_s=wall_time_s,
-        references=[_curves(r, p0, p1) for r, p0, p1 in zip(problem.refs, preds0, preds,
-                                                             strict=True)],
-        **extras,
-    )  # fmt: skip
-
-
-def _curves(r, before, after) -> dict:
-    """A reference's data and the model's channels before and after the fit."""
-
-    def columns(a):
-        return {c: np.asarray(a)[:, CHANNELS.index(c)] for c in r.channels}
-
-    data = np.where(r.mask > 0, r.obs, np.nan)  # left-out samples are not drawn as data
-    return {"name": r.name, "t": r.ts, "channels": r.channels, "data": columns(data),
-            "before": columns(before), "after": columns(after)}  # fmt: skip

@@ -1,4 +1,4 @@
-"""Checks of scalar options (`calibrate`'s keyword arguments, reference weights and
+"""Checks of scalar options (the fields of `_options`' objects, reference weights and
 scales): each raises a one-line `ConfigError` naming the option and what it got."""
 
 import math
@@ -26,7 +26,9 @@ def check_positive(name: str, value: Any, *, finite: bool = False) -> None:
 
 
 def check_integer(name: str, value: Any, *, minimum: int) -> None:
-    """``value`` is an int (not a bool) >= ``minimum`` (0 or 1)."""
+    """``value`` is an int (not a bool) >= ``minimum``."""
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        kind = "positive" if minimum > 0 else "non-negative"
-        raise ConfigError(f"{name} must be a {kind} integer, got {value!r}")
+        kind = {0: "a non-negative integer", 1: "a positive integer"}.get(
+            minimum, f"an integer >= {minimum}"
+        )
+        raise ConfigError(f"{name} must be {kind}, got {value!r}")

@@ -4,10 +4,11 @@ Gauss-Newton check at the end (`confirm`).
 After each accepted step ``k``: converged when the relative loss change ``|L_k - L_{k-1}|
 / L_k < ftol`` (default 1e-8) for ``patience`` (5) consecutive steps, or ``max |dL/du| <
 gtol L`` (default 1e-6: a 1 % change of any parameter changes the loss by less than
-``gtol`` percent, at first order). L-BFGS also stops, converged, on a predicted decrease
-``g.d/2 < ftol L``, or on a line search that finds no decrease while ``g.d/2 < 1e-6 L``
-(the loss's noise floor: adaptive steps make it rough at about 1e-6 relative).
-Otherwise the step budget ends the fit.
+``gtol`` percent, at first order). Where L-BFGS stalls (a line search with no decrease, a
+predicted decrease ``g.d/2 < ftol L``, or a step gaining less than 1e-6 of the loss, its
+noise floor: adaptive steps make it rough at about 1e-6 relative), it goes on in
+coordinates whitened by the Gauss-Newton Hessian there (`_optimisers`); a second stall at
+a freshly whitened point ends the fit. Otherwise the step budget ends the fit.
 
 Whatever the optimiser says, the fit counts as converged only if a Gauss-Newton step at
 the end would lower the loss by less than `GN_DECREMENT_TOL` (0.1 %): this catches

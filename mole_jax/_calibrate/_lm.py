@@ -33,15 +33,14 @@ converged when, after an accepted step, the Gauss-Newton decrement ``g^T H^+ g /
 (the relative decrease a full Gauss-Newton step would still bring) is below ``ftol``, or
 the gradient is below ``gtol L``, or the relative loss change stays below ``ftol`` for
 ``patience`` steps; when a step is rejected while the decrement is below the loss's
-roughness (`NOISE_FLOOR`, 1e-6: measured on ``calibration/joint.toml``, the fit reached
-its minimum in 14 iterations and then spent 11 more rejecting steps at a decrement of
-1.5e-8); and when no step decreases the loss (``lambda`` past `LAMBDA_MAX`)
-while a full Gauss-Newton step would gain less than `STALL_DECREMENT` of the loss (0.1 %,
-the final check's `GN_DECREMENT_TOL`): adaptive solver steps make the loss rough at about
-1e-6 relative, and along directions the data barely determine, the Gauss-Newton model's
-small predicted gains are not resolvable (measured on ``calibration/all_gains.toml``:
-the fit stalls with a predicted gain of 1e-3 to 1e-5, at the same loss). Otherwise the
-step budget ends it.
+roughness (`NOISE_FLOOR`, 1e-6: below it, rejected steps only spend evaluations, as
+on ``calibration/joint.toml`` at its minimum); and when no step decreases the loss
+(``lambda`` past `LAMBDA_MAX`) while a full Gauss-Newton step would gain less than
+`STALL_DECREMENT` of the loss (0.1 %, the final check's `GN_DECREMENT_TOL`): adaptive
+solver steps make the loss rough at about 1e-6 relative, and along directions the data
+barely determine, the Gauss-Newton model's small predicted gains are not resolvable (on
+``calibration/all_gains.toml`` the fit stalls with a predicted gain of 1e-3 to 1e-5, at
+the same loss). Otherwise the step budget ends it.
 """
 
 import dataclasses
@@ -52,6 +51,7 @@ import numpy as np
 
 from .._progress import AbstractProgressMeter
 from ._convergence import GN_DECREMENT_TOL, NOISE_FLOOR, Convergence
+from ._loss import irls_weights, rho
 
 #: Initial ``lambda`` relative to the largest diagonal entry of ``H`` (Nielsen's tau).
 TAU = 1e-3
@@ -62,26 +62,6 @@ MAX_STEP = 1.0
 #: A stalled member (no step decreases the loss) has converged if a full Gauss-Newton
 #: step would gain less than this fraction of the loss: the final check's.
 STALL_DECREMENT = GN_DECREMENT_TOL
-
-
-def rho_np(res: np.ndarray, loss: str, delta) -> np.ndarray:
-    """The loss of scaled residuals (NumPy twin of `_problem.rho`)."""
-    if loss == "huber":
-        a = np.abs(res)
-        return np.where(a <= delta, res**2, 2 * delta * a - delta**2)
-    if loss == "cauchy":
-        return delta**2 * np.log1p((res / delta) ** 2)
-    return res**2
-
-
-def irls_weights(res: np.ndarray, loss: str, delta) -> np.ndarray:
-    """``omega = rho'(r) / (2 r)``: 1 for ``"l2"``."""
-    if loss == "huber":
-        a = np.abs(res)
-        return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
-    if loss == "cauchy":
-        return 1.0 / (1.0 + (res / delta) ** 2)
-    return np.ones_like(res)
 
 
 class Evaluation(NamedTuple):
@@ -102,16 +82,22 @@ class Evaluation(NamedTuple):
             return np.where(sel.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
 
         return Evaluation(
-            pick(self.res, other.res), pick(self.jac, other.jac),
+            pick(self.res, other.res),
+            pick(self.jac, other.jac),
             [pick(a, b) for a, b in zip(self.preds, other.preds, strict=True)],
-            pick(self.ok, other.ok), pick(self.jac_log, other.jac_log),
-        )  # fmt: skip
+            pick(self.ok, other.ok),
+            pick(self.jac_log, other.jac_log),
+        )
 
     def member(self, b: int) -> "Evaluation":
         """Member ``b`` as a batch of one."""
-        return Evaluation(self.res[b : b + 1], self.jac[b : b + 1],
-                          [p[b : b + 1] for p in self.preds], self.ok[b : b + 1],
-                          self.jac_log[b : b + 1])  # fmt: skip
+        return Evaluation(
+            self.res[b : b + 1],
+            self.jac[b : b + 1],
+            [p[b : b + 1] for p in self.preds],
+            self.ok[b : b + 1],
+            self.jac_log[b : b + 1],
+        )
 
 
 Evaluate = Callable[[np.ndarray], Evaluation]
@@ -130,12 +116,12 @@ class LeastSquares:
 
     def value(self, res: np.ndarray) -> np.ndarray:
         """``L`` per member."""
-        return np.sum(self.weights * rho_np(res, self.loss, self.delta), axis=-1)
+        return np.sum(self.weights * rho(np, res, self.loss, self.delta), axis=-1)
 
     def model(self, res: np.ndarray, jac: np.ndarray):
         """``(H, g)`` per member (held parameters' rows and columns removed, as
         identity rows: their step is 0)."""
-        w = self.weights * irls_weights(res, self.loss, self.delta)
+        w = self.weights * irls_weights(np, res, self.loss, self.delta)
         h = np.einsum("bmi,bm,bmj->bij", jac, w, jac)
         g = np.einsum("bmi,bm,bm->bi", jac, w, res)
         if self.held is not None:
@@ -246,9 +232,9 @@ def _model(objective: LeastSquares, ev: Evaluation):
 
 
 def _few(active: int, batch: int) -> bool:
-    """Whether ``active`` members of a batch of ``batch`` are cheaper one at a time: on
-    the 2-core machine a batch of 9 costs about 5 calls of one (0.19 s against 0.037 s
-    for the joint calibration study), so up to about half the batch."""
+    """Whether ``active`` members of a batch of ``batch`` are cheaper one at a time: a
+    batch's call costs about as much as single calls for half its members, so up to
+    about half the batch."""
     return batch > 1 and 0 < active <= batch // 2
 
 
@@ -260,14 +246,17 @@ def evaluate_one_at_a_time(single: Evaluate, u: np.ndarray) -> Evaluation:
         return np.concatenate(rows, axis=0)
 
     return Evaluation(
-        cat([p.res for p in parts]), cat([p.jac for p in parts]),
+        cat([p.res for p in parts]),
+        cat([p.jac for p in parts]),
         [cat([p.preds[i] for p in parts]) for i in range(len(parts[0].preds))],
-        cat([p.ok for p in parts]), cat([p.jac_log for p in parts]),
-    )  # fmt: skip
+        cat([p.ok for p in parts]),
+        cat([p.jac_log for p in parts]),
+    )
 
 
-def _evaluate_members(single: Evaluate, u: np.ndarray, active: np.ndarray,
-                      current: Evaluation) -> Evaluation:  # fmt: skip
+def _evaluate_members(
+    single: Evaluate, u: np.ndarray, active: np.ndarray, current: Evaluation
+) -> Evaluation:
     """`current` with the rows of the ``active`` members replaced by ``single`` at their
     points ``u`` (the inactive members' ``u`` are the points `current` holds)."""
     res, jac, jac_log = current.res.copy(), current.jac.copy(), current.jac_log.copy()
@@ -289,6 +278,7 @@ def levenberg_marquardt(
     meter: AbstractProgressMeter,
     *,
     label: str = "optimising (Levenberg-Marquardt)",
+    measure: str = "loss",
     first: Evaluation | None = None,
     callback: Callable | None = None,
     single: Evaluate | None = None,
@@ -296,6 +286,8 @@ def levenberg_marquardt(
 ) -> Trace:
     """Minimise `objective` from each row of ``u0`` ``(B, P)`` (see the module docstring).
 
+    ``label`` names the meter's task, ``measure`` the objective's value on it (``"loss"``:
+    the fit's, ``L``; a profile's is the noise model's ``"chi2"``, on another scale).
     ``first``: the evaluation at ``u0`` if already made. Members whose run fails at the
     start are reported (``reasons``) and not stepped. ``callback(k, L, max |dL/du|)``
     after each iteration (the best member's). ``single``: an `Evaluate` of one point
@@ -315,37 +307,28 @@ def levenberg_marquardt(
     ok = finite_members(ev, value, h, g)
     h, g = _sanitised(h, g, ok)
     feasible = ok.copy()
-    d = np.maximum(np.diagonal(h, axis1=1, axis2=2), 1e-300)
-    lam = TAU * d.max(axis=1)
-    nu = np.full(n_b, 2.0)
-    active = ok.copy()
-    converged = np.zeros(n_b, bool)
-    reasons = ["step budget" if steps else "steps = 0: evaluated at the start"] * n_b
-    for b in np.flatnonzero(~ok):
-        reasons[b] = START_FAILED
+    m = _Members(n_b, np.maximum(np.diagonal(h, axis1=1, axis2=2), 1e-300), ok, steps)
     history = [[float(v)] for v in value]
-    quiet = np.zeros(n_b, int)
-    accepted = np.zeros(n_b, int)
-    warnings: list[str] = []
     k = 0
     if steps:
         meter.init(label, total=steps, unit="steps")
     try:
         for k in range(1, steps + 1):
-            if not active.any():
+            if not m.active.any():
                 k -= 1
                 break
-            delta = _solve(h, d, lam, g)
+            delta = _solve(h, m.d, m.lam, g)
             # Clipped per component: shortening the whole step instead would let one
             # parameter sliding into a saturated transform stall all the others.
             delta = np.clip(delta, -MAX_STEP, MAX_STEP)
-            delta[~active] = 0.0
+            delta[~m.active] = 0.0
             # Predicted decrease of the (majorising) Gauss-Newton model.
-            predicted = -(2 * np.einsum("bi,bi->b", g, delta)
-                          + np.einsum("bi,bij,bj->b", delta, h, delta))  # fmt: skip
+            predicted = -(
+                2 * np.einsum("bi,bi->b", g, delta) + np.einsum("bi,bij,bj->b", delta, h, delta)
+            )
             trial = u + delta
-            if single is not None and (one_at_a_time or _few(int(active.sum()), n_b)):
-                tev = _evaluate_members(single, trial, active, ev)
+            if single is not None and (one_at_a_time or _few(int(m.active.sum()), n_b)):
+                tev = _evaluate_members(single, trial, m.active, ev)
             else:
                 tev = evaluate(trial)
             calls += 1
@@ -353,71 +336,94 @@ def levenberg_marquardt(
             # A trial whose run failed, or whose residuals or Jacobian are not finite,
             # is a rejection like a loss increase: no NaN enters the model.
             th, tg = _model(objective, tev)
-            tok = finite_members(tev, tvalue, th, tg)
-            better = active & tok & (tvalue < value)
-            for b in range(n_b):
-                if not active[b]:
-                    continue
-                if better[b]:
-                    # Capped at 1 (a decrease beyond the model's: the same 1/3), so that
-                    # a tiny predicted decrease cannot overflow the cube.
-                    ratio = min((value[b] - tvalue[b]) / max(predicted[b], 1e-300), 1.0)
-                    lam[b] *= max(1 / 3, 1 - (2 * ratio - 1) ** 3)
-                    nu[b] = 2.0
-                    rel = (value[b] - tvalue[b]) / max(tvalue[b], 1e-300)
-                    quiet[b] = quiet[b] + 1 if rel < rule.ftol else 0
-                    accepted[b] += 1
-                else:
-                    lam[b] *= nu[b]
-                    nu[b] *= 2
+            better = m.active & finite_members(tev, tvalue, th, tg) & (tvalue < value)
+            m.damp(better, value, tvalue, predicted, rule)
             if better.any():
                 sel = better
                 u[sel] = trial[sel]
                 value[sel] = tvalue[sel]
                 ev = ev.select(tev, sel)
                 h[sel], g[sel] = th[sel], tg[sel]
-                d[sel] = np.maximum(d[sel], np.diagonal(h[sel], axis1=1, axis2=2))
-            decrement = gn_decrement(h, g, value)
-            for b in range(n_b):
-                if not active[b]:
-                    continue
+                m.d[sel] = np.maximum(m.d[sel], np.diagonal(h[sel], axis1=1, axis2=2))
+            for b in np.flatnonzero(m.active):
                 history[b].append(float(value[b]))
-                stop = None
-                if better[b]:
-                    if decrement[b] < rule.ftol:
-                        stop = "Gauss-Newton decrement below ftol"
-                    elif np.max(np.abs(2 * g[b])) < rule.gtol * value[b]:
-                        stop = "gradient below gtol"
-                    elif quiet[b] >= rule.patience:
-                        stop = f"relative loss change < ftol for {rule.patience} steps"
-                    if stop is not None:
-                        converged[b] = True
-                elif decrement[b] < NOISE_FLOOR:
-                    # A rejected step where a full Gauss-Newton step would gain less than
-                    # the loss's roughness: nothing left to resolve (growing lambda to
-                    # LAMBDA_MAX would only spend about ten more evaluations).
-                    stop = (f"no step decreases the loss (a Gauss-Newton step would gain "
-                            f"{decrement[b]:.1e} of it: below the loss's resolution)")  # fmt: skip
-                    converged[b] = True
-                elif lam[b] > LAMBDA_MAX * max(d[b].max(), 1e-300):
-                    at_floor = decrement[b] < STALL_DECREMENT
-                    stop = "no step decreases the loss" + (
-                        f" (a Gauss-Newton step would gain {decrement[b]:.1e} of it: at the "
-                        "loss's resolution)"
-                        if at_floor
-                        else f" (a Gauss-Newton step would still gain {decrement[b]:.1e} of it)"
-                    )
-                    converged[b] = at_floor
-                if stop is not None:
-                    reasons[b] = stop
-                    active[b] = False
+            m.judge(better, gn_decrement(h, g, value), g, value, rule)
             best = int(np.argmin(np.where(ok, value, np.inf)))
-            meter.step(k, f"loss {value[best]:.4g}")
+            meter.step(k, f"{measure} {value[best]:.4g}")
             if callback is not None:
                 callback(k, float(value[best]), float(np.max(np.abs(2 * g[best]))))
     finally:
         if steps:
             best = int(np.argmin(np.where(ok, value, np.inf)))
-            meter.close(f"{k} iterations, loss {value[best]:.4g}: {reasons[best]}")
-    return Trace(u, value, ev, history, converged, reasons, accepted, k, calls, warnings,
-                 feasible)  # fmt: skip
+            meter.close(f"{k} iterations, {measure} {value[best]:.4g}: {m.reasons[best]}")
+    return Trace(u, value, ev, history, m.converged, m.reasons, m.accepted, k, calls, [], feasible)
+
+
+class _Members:
+    """Each member's damping (``lambda``, its growth ``nu``, the scaling ``D``), its
+    count of accepted steps and of quiet ones in a row, and its verdict (active,
+    converged, the reason)."""
+
+    def __init__(self, n_b: int, d: np.ndarray, ok: np.ndarray, steps: int):
+        self.d = d
+        self.lam = TAU * d.max(axis=1)
+        self.nu = np.full(n_b, 2.0)
+        self.active = ok.copy()
+        self.converged = np.zeros(n_b, bool)
+        self.reasons = ["step budget" if steps else "steps = 0: evaluated at the start"] * n_b
+        for b in np.flatnonzero(~ok):
+            self.reasons[b] = START_FAILED
+        self.quiet = np.zeros(n_b, int)
+        self.accepted = np.zeros(n_b, int)
+
+    def damp(self, better, value, tvalue, predicted, rule: Convergence) -> None:
+        """After a trial: an accepted member's ``lambda`` shrinks by Nielsen's rule, a
+        rejected one's grows by ``nu`` (doubling on each rejection in a row)."""
+        for b in np.flatnonzero(self.active):
+            if better[b]:
+                # Capped at 1 (a decrease beyond the model's: the same 1/3), so that a
+                # tiny predicted decrease cannot overflow the cube.
+                ratio = min((value[b] - tvalue[b]) / max(predicted[b], 1e-300), 1.0)
+                self.lam[b] *= max(1 / 3, 1 - (2 * ratio - 1) ** 3)
+                self.nu[b] = 2.0
+                rel = (value[b] - tvalue[b]) / max(tvalue[b], 1e-300)
+                self.quiet[b] = self.quiet[b] + 1 if rel < rule.ftol else 0
+                self.accepted[b] += 1
+            else:
+                self.lam[b] *= self.nu[b]
+                self.nu[b] *= 2
+
+    def judge(self, better, decrement, g, value, rule: Convergence) -> None:
+        """Stop the members that have converged or stalled (module docstring)."""
+        for b in np.flatnonzero(self.active):
+            stop, converged = self._stop(b, better[b], decrement[b], g[b], value[b], rule)
+            if stop is not None:
+                self.reasons[b], self.converged[b] = stop, converged
+                self.active[b] = False
+
+    def _stop(self, b, better, decrement, g, value, rule) -> tuple[str | None, bool]:
+        if better:
+            if decrement < rule.ftol:
+                return "Gauss-Newton decrement below ftol", True
+            if np.max(np.abs(2 * g)) < rule.gtol * value:
+                return "gradient below gtol", True
+            if self.quiet[b] >= rule.patience:
+                return f"relative loss change < ftol for {rule.patience} steps", True
+            return None, False
+        if decrement < NOISE_FLOOR:
+            # A rejected step where a full Gauss-Newton step would gain less than the
+            # loss's roughness: nothing left to resolve (growing lambda to LAMBDA_MAX
+            # would only spend about ten more evaluations).
+            return (
+                f"no step decreases the loss (a Gauss-Newton step would gain "
+                f"{decrement:.1e} of it: below the loss's resolution)"
+            ), True
+        if self.lam[b] > LAMBDA_MAX * max(self.d[b].max(), 1e-300):
+            at_floor = decrement < STALL_DECREMENT
+            gain = (
+                f" (a Gauss-Newton step would gain {decrement:.1e} of it: at the loss's resolution)"
+                if at_floor
+                else f" (a Gauss-Newton step would still gain {decrement:.1e} of it)"
+            )
+            return "no step decreases the loss" + gain, bool(at_floor)
+        return None, False

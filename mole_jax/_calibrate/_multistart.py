@@ -1,7 +1,8 @@
 """Multi-start fits: starting points, and the distinct optima the fits reached.
 
-``starts = N`` fits from N points at once, as one batch of the compiled program
-(`_lm`): the configured start and N - 1 points drawn at random (``seed``), each
+``MultiStart(starts=N)`` (a study's ``starts = N``) fits from N points at once, as one
+batch of the compiled program (`_lm`): the configured start and N - 1 points drawn at
+random (``seed``), each
 component independently:
 
 - bounded above and below (``lo > 0``): log-uniform on ``[lo, hi]``; ``lo = 0``:
@@ -28,8 +29,9 @@ from ._parameters import Component
 SAME_OPTIMUM = 1e-3
 
 
-def starting_points(free: list[Component], p0: np.ndarray, n: int, spread: float,
-                    seed: int) -> np.ndarray:  # fmt: skip
+def starting_points(
+    free: list[Component], p0: np.ndarray, n: int, spread: float, seed: int
+) -> np.ndarray:
     """``(n, P)`` natural starting points; the first is ``p0``."""
     rng = np.random.default_rng(seed)
     out = np.empty((n, len(free)))
@@ -53,9 +55,15 @@ def starting_points(free: list[Component], p0: np.ndarray, n: int, spread: float
     return out
 
 
-def optima(values: np.ndarray, ok: np.ndarray, converged: np.ndarray,
-           params: np.ndarray, names: list[str], u: np.ndarray | None = None,
-           hessians: np.ndarray | None = None) -> list[dict]:  # fmt: skip
+def optima(
+    values: np.ndarray,
+    ok: np.ndarray,
+    converged: np.ndarray,
+    params: np.ndarray,
+    names: list[str],
+    u: np.ndarray | None = None,
+    hessians: np.ndarray | None = None,
+) -> list[dict]:
     """The distinct optima, best first: loss, how many fits reached it (and how many of
     them converged), which fits (indices into the starts), and the best fit's
     parameters. ``u`` ``(B, P)`` and ``hessians`` ``(B, P, P)`` (Gauss-Newton, in ``u``)

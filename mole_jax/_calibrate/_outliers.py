@@ -9,10 +9,11 @@ residual ``|r_k| / sigma`` exceeds `OUTLIER_THRESHOLD` (5) is reported: for Gaus
 noise such a value has probability 6e-7, so a 100,000-sample log gives a false alarm
 with probability 6 %.
 
-The robust fit (`calibrate(robust=True)`) uses Huber's loss (or Cauchy's, if asked for)
-with ``delta = c sigma`` per reference and channel, ``c`` = 1.345 for Huber and 2.385 for
+The robust fit (``calibrate(robust=Robust())``, a study's ``robust = true``: a `Robust`
+loss whose scale is estimated) uses Huber's loss (or Cauchy's, if asked for) with
+``delta = c sigma`` per reference and channel, ``c`` = 1.345 for Huber and 2.385 for
 Cauchy (95 % efficiency for Gaussian noise), ``sigma`` re-estimated from the residuals
-after each fit until it changes by less than 10 %.
+after each fit (the first is least squares) until it changes by less than 10 %.
 """
 
 import numpy as np
@@ -47,8 +48,12 @@ def robust_sigma(res: np.ndarray, refs: list[PreparedReference]) -> np.ndarray:
     return np.concatenate(out)
 
 
-def find_outliers(res: np.ndarray, preds: list, refs: list[PreparedReference],
-                  threshold: float = OUTLIER_THRESHOLD) -> list[dict]:  # fmt: skip
+def find_outliers(
+    res: np.ndarray,
+    preds: list,
+    refs: list[PreparedReference],
+    threshold: float = OUTLIER_THRESHOLD,
+) -> list[dict]:
     """Samples whose standardised residual exceeds ``threshold``, largest first:
     reference, time (s), channel, data and model values and their difference (channel
     units), and the standardised residual ``z`` (data minus model, in robust standard
@@ -63,11 +68,17 @@ def find_outliers(res: np.ndarray, preds: list, refs: list[PreparedReference],
         pred = np.asarray(pred)
         for i, j in zip(*np.nonzero((np.abs(z) > threshold) & (r.mask > 0)), strict=True):
             c = CHANNELS[j]
-            found.append({
-                "reference": r.name, "t": float(r.ts[i]), "channel": c,
-                "unit": CHANNEL_UNITS[c], "data": float(r.obs[i, j]),
-                "model": float(pred[i, j]), "data_minus_model": float(r.obs[i, j] - pred[i, j]),
-                "z": float(z[i, j]),
-            })  # fmt: skip
+            found.append(
+                {
+                    "reference": r.name,
+                    "t": float(r.ts[i]),
+                    "channel": c,
+                    "unit": CHANNEL_UNITS[c],
+                    "data": float(r.obs[i, j]),
+                    "model": float(pred[i, j]),
+                    "data_minus_model": float(r.obs[i, j] - pred[i, j]),
+                    "z": float(z[i, j]),
+                }
+            )
         offset += n
     return sorted(found, key=lambda o: -abs(o["z"]))

@@ -163,8 +163,9 @@ def _start(key: str, base: str, refs: list[PreparedReference], warnings: list[st
     return start
 
 
-def expand(keys: Sequence[str], refs: list[PreparedReference],
-           warnings: list[str]) -> list[Component]:  # fmt: skip
+def expand(
+    keys: Sequence[str], refs: list[PreparedReference], warnings: list[str]
+) -> list[Component]:
     """Components of the requested keys (each once), in the order asked."""
     comps: dict[str, Component] = {}
     for key in keys:
@@ -191,14 +192,36 @@ def sensor_components(refs: list[PreparedReference]) -> list[Component]:
     for i, r in enumerate(refs):
         if r.offset is not None:
             lo, hi = r.offset
-            comps.append(Component(name=f"{r.name}.offset", key="offset", index=None,
-                                   start=0.0, lo=lo, hi=hi, kind="offset", reference=i,
-                                   scale=max(abs(lo), abs(hi))))  # fmt: skip
+            comps.append(
+                Component(
+                    name=f"{r.name}.offset",
+                    key="offset",
+                    index=None,
+                    start=0.0,
+                    lo=lo,
+                    hi=hi,
+                    kind="offset",
+                    reference=i,
+                    scale=max(abs(lo), abs(hi)),
+                )
+            )
         for c in r.bias:
             j = _CHANNELS.index(c)
-            comps.append(Component(name=f"{r.name}.bias.{c}", key="bias", index=None, start=0.0,
-                                   lo=-math.inf, hi=math.inf, transform="linear", kind="bias",
-                                   reference=i, channel=c, scale=float(r.scale[j])))  # fmt: skip
+            comps.append(
+                Component(
+                    name=f"{r.name}.bias.{c}",
+                    key="bias",
+                    index=None,
+                    start=0.0,
+                    lo=-math.inf,
+                    hi=math.inf,
+                    transform="linear",
+                    kind="bias",
+                    reference=i,
+                    channel=c,
+                    scale=float(r.scale[j]),
+                )
+            )
     return comps
 
 

@@ -12,17 +12,16 @@ the channel's scale ``s_rc`` (`_references`)::
 that a reference's weight does not depend on how densely it is sampled. ``rho(r) = r^2``
 (``"l2"``), or a robust ``"huber"`` (``r^2`` for ``|r| <= delta``, ``2 delta |r| -
 delta^2`` beyond) or ``"cauchy"`` (``delta^2 log(1 + r^2/delta^2)``); ``delta`` is
-``robust_scale`` (in channel scales, default 0.1).
+`Robust.scale`, in channel scales (`_loss`).
 
 **Gradients** use reverse mode through the solve with ``diffrax.RecursiveCheckpointAdjoint``
 (exact gradient of the discretised solve, never the backsolve adjoint). Its ``checkpoints``
 (default None: diffrax's own binomial schedule for ``max_steps``) set the memory: about
 ``checkpoints x`` the solver's loop state (a few hundred float64s here) plus the saved
-trajectory, against recomputing steps in the reverse pass. Measured for the Table 2 case
-(5,003 s, 294 solver steps, 200 saved times; ``benchmarks/bench_calibration.py``): XLA
-temporaries of the value-and-gradient 0.1 MB with 64 checkpoints, 0.2 MB by default,
-0.9 MB with 2,048, at the same ~0.07 s per gradient; the process peak (~1.3 GB) is XLA's
-compilation, not the checkpoints.
+trajectory, against recomputing steps in the reverse pass. For the Table 2 case the
+temporaries stay small whatever the checkpoints, at the same cost per gradient, and the
+process's peak memory is XLA's compilation, not the checkpoints
+(``benchmarks/calibration_memory.py``; its numbers in ``benchmarks/RESULTS.md``).
 
 The **Jacobian** ``J = d res / d log p`` of the residuals (`evaluation_program`,
 forward mode through the solve with ``diffrax.ForwardMode``, one JVP per parameter)
@@ -30,7 +29,8 @@ serves the default Levenberg-Marquardt fit (`_lm`, in ``u`` by the chain rule), 
 (`_statistics`), multi-start fits and profiles: it takes a batch of points, and the
 references of one structure are stacked so that one compiled solve serves them.
 
-`loss_and_grad` (Adam, L-BFGS) and `evaluation_program` are compiled once per structure
+`loss_and_grad` (Adam; L-BFGS with ``gradient="reverse"``) and `evaluation_program` (the
+Jacobian, which L-BFGS's forward-mode gradient uses too) are compiled once per structure
 (transforms, loss, solver configurations, model structure, batch size): new values,
 starting points, tolerances or data of the same shapes reuse them
 (``eqx.debug.get_num_traces(loss_and_grad)``, ``evaluation_program.compilations``).
@@ -53,8 +53,10 @@ from .._dynamics import Model
 from .._errors import ConfigError
 from .._program import Program
 from .._simulate import SolverConfig, solve
-from ._checks import check_choice, check_integer, check_positive
+from ._checks import check_integer
 from ._lm import Evaluation
+from ._loss import rho
+from ._options import Robust, check_option
 from ._parameters import (
     Component,
     apply_options,
@@ -65,18 +67,6 @@ from ._parameters import (
 )
 from ._references import CHANNELS, PreparedReference, Reference, prepare_reference
 from ._transforms import from_natural, resolved_kind, to_natural
-
-LOSSES = ("l2", "huber", "cauchy")
-
-
-def rho(res, loss: str, delta):
-    """The loss of scaled residuals ``res``: ``"l2"``, ``"huber"`` or ``"cauchy"``."""
-    if loss == "huber":
-        a = jnp.abs(res)
-        return jnp.where(a <= delta, res**2, 2 * delta * a - delta**2)
-    if loss == "cauchy":
-        return delta**2 * jnp.log1p((res / delta) ** 2)
-    return res**2
 
 
 def _channels(model: Model, t, z):
@@ -164,8 +154,10 @@ class Objective(eqx.Module):
 
     def __call__(self, u) -> tuple[Float[Array, ""], Bool[Array, ""]]:
         res, _, ok = self.residuals(self.to_natural(u))
-        total = sum(term.weight * jnp.sum(rho(r, self.loss, self.delta))
-                    for term, r in zip(self.terms, res, strict=True))  # fmt: skip
+        total = sum(
+            term.weight * jnp.sum(rho(jnp, r, self.loss, self.delta))
+            for term, r in zip(self.terms, res, strict=True)
+        )
         return total, ok
 
 
@@ -192,12 +184,10 @@ def _term_evaluation(q, term: Term, signed: tuple[bool, ...]):
     Column ``j`` of every member's Jacobian is one JVP of the batched residuals along
     ``e_j`` in every member at once (members are independent), and the ``P`` columns are
     a `jax.vmap` over those tangents: ``vmap_j(jvp(vmap_B(residuals)))``. That batches
-    the solver's loops over members before differentiating them, which traces about 20 %
-    faster than the equivalent ``vmap_B(jacfwd(residuals))`` (measured on the joint
-    study: 7.0 s against 8.3 s for the tracking run) and runs as fast: the primal is
+    the solver's loops over members before differentiating them, which traces faster
+    than the equivalent ``vmap_B(jacfwd(residuals))`` and runs as fast: the primal is
     still solved once per member and the tangents ride on its steps. Residuals and
-    predictions are bit-equal to the other order's, Jacobians equal to rounding (1e-13
-    absolute on that study)."""
+    predictions are bit-equal to the other order's, Jacobians equal to rounding."""
 
     def batched(qb):
         def one(q1):
@@ -223,16 +213,15 @@ def _group_evaluation(q, terms: Term, signed: tuple[bool, ...]):
 
 
 #: The calibration's one compiled program: residuals and their Jacobian for a batch of
-#: points and a group of references of one structure. XLA's optimisation level 1 halves
-#: its compile time against the default (level 2 here) at the same run time (measured on
-#: the 2-core machine: 19 s against 34 s to compile, 0.11 s a call either way).
+#: points and a group of references of one structure. XLA's optimisation level 1 about
+#: halves its compile time against the default (level 2 here) at the same run time.
 evaluation_program = Program(
     _group_evaluation, "calibration", {"xla_backend_optimization_level": 1}
 )
 
 
 def _stack(terms: Sequence[Term]) -> Term:
-    # On the host: as eager jnp.stack, each leaf's shape compiles apart (0.1 s cold).
+    # On the host: as eager jnp.stack, each leaf's shape would compile apart.
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *terms)
 
 
@@ -248,8 +237,7 @@ def _structure(term: Term):
     """What must match for references to share one compiled solve."""
     dynamic, static = eqx.partition(term, eqx.is_array)
     leaves, treedef = jax.tree.flatten(dynamic)
-    return (treedef, tuple((x.shape, x.dtype) for x in leaves),
-            jax.tree.flatten(static)[1])  # fmt: skip
+    return (treedef, tuple((x.shape, x.dtype) for x in leaves), jax.tree.flatten(static)[1])
 
 
 # A failure inside the implicit solver's linear solves (lineax raises on non-finite
@@ -297,8 +285,7 @@ class CalibrationProblem:
 
     def _natural(self, u) -> tuple[np.ndarray, np.ndarray]:
         """``p(u)`` and ``dp/du`` (elementwise) on the host, by one compiled program (as
-        eager operations, each of the transforms' steps compiled apart: about 0.4 s of a
-        cold calibration)."""
+        eager operations, each of the transforms' steps would compile apart)."""
         o = self.objective
         p, dp = _natural_jvp(jnp.asarray(u, dtype=float), o.kinds, o.lo, o.hi, o.ref)
         return np.asarray(p), np.asarray(dp)
@@ -367,8 +354,9 @@ class CalibrationProblem:
 
     def row_weights(self) -> np.ndarray:
         """``a = w_r / N_r`` per flat residual (0 where the channel is unused)."""
-        return np.concatenate([(r.weight / n) * r.mask.ravel()
-                               for r, n in zip(self.refs, self.counts, strict=True)])  # fmt: skip
+        return np.concatenate(
+            [(r.weight / n) * r.mask.ravel() for r, n in zip(self.refs, self.counts, strict=True)]
+        )
 
     def coordinates(self, u) -> tuple[np.ndarray, np.ndarray]:
         """The statistics' coordinates ``q(u)`` (`natural`: ``log p``, or ``p`` for
@@ -399,17 +387,20 @@ def build_problem(
     references: Sequence[Reference],
     parameters: Sequence[str],
     *,
-    loss: str = "l2",
-    robust_scale: float = 0.1,
+    robust: Robust | None = None,
     transform: str | dict = "log",
     bounds: dict | None = None,
     frozen: Sequence[str] = (),
     checkpoints: int | None = None,
 ) -> CalibrationProblem:
-    """Validate the references and parameters (as `calibrate`) and prepare the loss.
-    Raises `ConfigError` on bad input; compiles nothing."""
-    check_choice("loss", loss, LOSSES)
-    check_positive("robust_scale", robust_scale)
+    """Validate the references and parameters (as `calibrate`) and prepare the loss:
+    least squares, or `robust`'s loss where it gives a fixed ``scale`` (an estimated one
+    is `calibrate`'s refits, on the host). Raises `ConfigError` on bad input; compiles
+    nothing."""
+    check_option("robust", robust, [Robust], optional=True)
+    loss, delta = (
+        ("l2", 0.1) if robust is None or robust.scale is None else (robust.loss, robust.scale)
+    )
     if checkpoints is not None:
         check_integer("checkpoints", checkpoints, minimum=1)
     if isinstance(parameters, str) or not parameters:
@@ -423,15 +414,27 @@ def build_problem(
     comps = expand(parameters, refs, warnings) + sensor_components(refs)
     apply_options(comps, transform, bounds, frozen)
     free = [c for c in comps if not c.frozen]
-    objective = _objective(refs, free, loss, robust_scale, checkpoints)
+    objective = _objective(refs, free, loss, delta, checkpoints)
     p0 = np.array([c.start for c in free])
-    return CalibrationProblem(refs=refs, components=comps, free=free, objective=objective,
-                              counts=[float(r.mask.sum()) for r in refs], p0=p0,
-                              u0=objective.from_natural(p0), warnings=warnings)  # fmt: skip
+    return CalibrationProblem(
+        refs=refs,
+        components=comps,
+        free=free,
+        objective=objective,
+        counts=[float(r.mask.sum()) for r in refs],
+        p0=p0,
+        u0=objective.from_natural(p0),
+        warnings=warnings,
+    )
 
 
-def _objective(refs: list[PreparedReference], free: list[Component], loss: str,
-               robust_scale: float, checkpoints: int | None) -> Objective:  # fmt: skip
+def _objective(
+    refs: list[PreparedReference],
+    free: list[Component],
+    loss: str,
+    robust_scale: float,
+    checkpoints: int | None,
+) -> Objective:
     adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
     terms = []
     for i, (r, a, keep) in enumerate(zip(refs, *assignments(refs, free), strict=True)):
@@ -442,21 +445,31 @@ def _objective(refs: list[PreparedReference], free: list[Component], loss: str,
         for j, c in enumerate(free):
             if c.kind == "bias" and c.reference == i:
                 bias[CHANNELS.index(c.channel), j] = 1.0
-        terms.append(Term(
-            model=r.run.model, assign=jnp.asarray(a), keep=jnp.asarray(keep),
-            ts=jnp.asarray(r.ts), obs=jnp.asarray(r.obs), mask=jnp.asarray(r.mask),
-            scale=jnp.asarray(r.scale), weight=jnp.asarray(r.weight / float(r.mask.sum())),
-            rtol=jnp.asarray(float(r.run.solver.rtol)),
-            atol=jnp.asarray(float(r.run.solver.atol)), offset=jnp.asarray(offset),
-            bias=jnp.asarray(bias), solver=solver, timed=bool(offset.any()),
-        ))  # fmt: skip
+        terms.append(
+            Term(
+                model=r.run.model,
+                assign=jnp.asarray(a),
+                keep=jnp.asarray(keep),
+                ts=jnp.asarray(r.ts),
+                obs=jnp.asarray(r.obs),
+                mask=jnp.asarray(r.mask),
+                scale=jnp.asarray(r.scale),
+                weight=jnp.asarray(r.weight / float(r.mask.sum())),
+                rtol=jnp.asarray(float(r.run.solver.rtol)),
+                atol=jnp.asarray(float(r.run.solver.atol)),
+                offset=jnp.asarray(offset),
+                bias=jnp.asarray(bias),
+                solver=solver,
+                timed=bool(offset.any()),
+            )
+        )
     return Objective(
         terms=tuple(terms),
         lo=jnp.asarray(np.array([c.lo if math.isfinite(c.lo) else 0.0 for c in free])),
         hi=jnp.asarray(np.array([c.hi if math.isfinite(c.hi) else 1.0 for c in free])),
         ref=jnp.asarray(
             np.array([c.scale if c.signed else max(c.start - c.lo, 1e-300) for c in free])
-        ),  # fmt: skip
+        ),
         delta=jnp.asarray(float(robust_scale)),
         kinds=tuple(resolved_kind(c.transform, c.lo, c.hi) for c in free),
         loss=loss,

@@ -20,28 +20,45 @@ study's ``profile_range``) either way of the fit (the whole range where undeterm
 grid where the model can be solved: +-3 standard errors of a poorly determined gain
 (relative error 2.4) span a factor 1,000, where solves are stiff or fail. Only
 parameters with a log grid are profiled (sensor offsets and biases, which may have
-either sign, are not). The other parameters start where
-the fit's Gauss-Newton model says they compensate (along a valley, the valley), inside
-their bounds. Every grid point is one member of a batched Levenberg-Marquardt fit with
-the parameter held (`_lm`): one compiled program for the whole profile. A grid point
-whose run fails (or whose Jacobian is not finite) at its start is infeasible: it is not
-fitted, its ``delta_chi2`` is ``None`` and it is listed in ``infeasible``; the interval
+either sign, are not). Each grid point is a Levenberg-Marquardt fit with the parameter
+held (`_lm`) on the fit's compiled program of one point, by continuation: the point at
+the fit first, from the fit, then outward on each side, each from its inner neighbour's
+optimum, the others moved as the Gauss-Newton model there says they compensate (along a
+valley, the valley), inside their bounds. A side stops at its first point whose chi2 is
+more than `CHI2_95` above the lowest found so far (the interval's end lies inside it,
+and it only rises against a lower minimum found later); the points beyond it are left
+off the reported grid. A grid point whose run fails (or whose Jacobian is not finite) at
+its start is infeasible: it is not fitted, its ``delta_chi2`` is ``None`` and it is
+listed in ``infeasible``, and the next point starts from the last optimum; the interval
 and the explored range are read off the feasible points.
 """
 
+import dataclasses
 import math
 
 import numpy as np
 
+from .._errors import ConfigError
+from .._progress import QuietProgressMeter
+from ._lm import Evaluation, LeastSquares, levenberg_marquardt
+from ._options import ProfileLikelihood
+from ._statistics import RELATIVE_ERROR_WARN, Statistics, residual_sigma
+
 #: chi-square quantile (1 degree of freedom) of the 95 % profile interval.
 CHI2_95 = 3.841458820694124
-#: The default plausible range of a profile (the study's ``profile_range``): its grid
-#: stays within this factor of the fitted value either way.
-PROFILE_RANGE = 30.0
+#: The default plausible range of a profile (`ProfileLikelihood.range`, the study's
+#: ``profile_range``): its grid stays within this factor of the fitted value either way.
+PROFILE_RANGE = ProfileLikelihood().range
 
 
-def grid(p: float, sd_log: float | None, lo: float, hi: float, points: int,
-         max_factor: float = PROFILE_RANGE) -> np.ndarray:  # fmt: skip
+def grid(
+    p: float,
+    sd_log: float | None,
+    lo: float,
+    hi: float,
+    points: int,
+    max_factor: float = PROFILE_RANGE,
+) -> np.ndarray:
     """``points`` natural values of a parameter around its fitted value ``p``, within a
     factor ``max_factor`` of it and inside ``(lo, hi)``."""
     max_span = math.log(max_factor)
@@ -86,14 +103,24 @@ def interval(values: np.ndarray, delta: np.ndarray, p: float) -> list[float | No
     return [lower, upper]
 
 
-def summarise(name: str, values: np.ndarray, chi2: np.ndarray, ok: np.ndarray, p: float,
-              sd_log: float | None, chi2_fit: float) -> dict:  # fmt: skip
+def summarise(
+    name: str,
+    values: np.ndarray,
+    chi2: np.ndarray,
+    ok: np.ndarray,
+    p: float,
+    sd_log: float | None,
+    chi2_fit: float,
+) -> dict:
     """A parameter's profile as reported in ``fit.json`` (``profiles``)."""
     chi2 = np.where(ok, chi2, np.nan)
     best = float(np.nanmin(np.append(chi2, chi2_fit)))
     delta = chi2 - best
-    wald = (None if sd_log is None else
-            [p * math.exp(-1.959964 * sd_log), p * math.exp(1.959964 * sd_log)])  # fmt: skip
+    wald = (
+        None
+        if sd_log is None
+        else [p * math.exp(-1.959964 * sd_log), p * math.exp(1.959964 * sd_log)]
+    )
     lo, hi = interval(values, delta, p)
     i_min = int(np.nanargmin(chi2)) if np.isfinite(chi2).any() else None
     explored = values[np.isfinite(chi2)]
@@ -113,3 +140,191 @@ def summarise(name: str, values: np.ndarray, chi2: np.ndarray, ok: np.ndarray, p
         "gauss_newton_95": wald,
         "bounded": lo is not None and hi is not None,
     }
+
+
+# --------------------------------------------------------------------------------------
+# Running the profiles of a fit
+# --------------------------------------------------------------------------------------
+
+
+def profiled_names(options: ProfileLikelihood | None, problem) -> list[str] | str:
+    """The component names to profile, or ``"poor"`` (decided after the fit)."""
+    if options is None:
+        return []
+    if options.parameters == "all":
+        return [c.name for c in problem.free if not c.signed]
+    if options.parameters == "poor":
+        return "poor"
+    names: list[str] = []
+    for spec in options.parameters:
+        hits = [c.name for c in problem.free if not c.signed and c.matches(spec)]
+        if not hits:
+            raise ConfigError(f"profile: {spec} is not among the fitted (free) parameters")
+        names += [n for n in hits if n not in names]
+    return names
+
+
+def poorly_determined(problem, stats: Statistics) -> list[str]:
+    """The free, log-gridded parameters whose relative standard error exceeds
+    `RELATIVE_ERROR_WARN` or is undetermined."""
+    rows = zip(problem.free, stats.errors, stats.relative, strict=True)
+    return [c.name for c, e, v in rows if not c.signed and (e is None or v > RELATIVE_ERROR_WARN)]
+
+
+def run_profiles(
+    problem,
+    final: Evaluation,
+    u_fit,
+    p_fit,
+    stats: Statistics,
+    names: list[str],
+    options: ProfileLikelihood,
+    solver,
+    meter,
+    failures,
+) -> list[dict]:
+    """Each named parameter's profile likelihood (`_one_profile`), with `solver`'s budget
+    and rule for each grid point's fit, each profile isolated (a failed one is recorded
+    in ``failures``, `_calibrate._Failures`, and left out). The meter shows each
+    profile's chi2 (the noise model's, module docstring), not the fit's loss."""
+    found = [
+        failures.run(
+            f"profile of {name}",
+            lambda n=name: _one_profile(
+                problem, final, u_fit, p_fit, stats, n, options, solver, meter
+            ),
+        )
+        for name in names
+    ]
+    return [pr for pr in found if pr is not None]
+
+
+def _one_profile(problem, final, u_fit, p_fit, stats, name, options, solver, meter) -> dict:
+    """One profile, by continuation on the fit's program of one point: the grid point at
+    the fit first (from the fit), then outward on each side, each point started from its
+    inner neighbour's optimum moved along the valley by the Gauss-Newton model there
+    (`conditional_start`), and fitted with `solver`'s budget and rule. A side ends at
+    its first point whose chi2 lies more than `CHI2_95` above the lowest found so far:
+    the interval's end lies inside it, and the points beyond it are left off the
+    reported grid."""
+    sigma = residual_sigma(final.res[0], problem.refs, problem.counts, len(problem.names))
+    weights = np.where(problem.row_weights() > 0, 1.0 / sigma**2, 0.0)
+    chi2 = LeastSquares(weights)
+    chi2_fit = float(chi2.value(final.res)[0])
+    j = problem.names.index(name)
+    c = problem.free[j]
+    sd = stats.relative[j] if stats.errors[j] is not None else None
+    values = grid(float(p_fit[j]), sd, c.lo, c.hi, options.points, options.range)
+    held = np.zeros((1, len(problem.names)), bool)
+    held[0, j] = True
+    objective = dataclasses.replace(chi2, held=held)
+    n = len(values)
+    i_fit = int(np.argmin(np.abs(np.log(values) - math.log(p_fit[j]))))
+    found = np.full(n, np.nan)
+    done = np.zeros(n, bool)
+    quiet = QuietProgressMeter()
+
+    def solve(i, anchor):
+        """Fit grid point ``i`` from ``anchor`` (``(u, d res / d log p)`` of an optimum)."""
+        u_from, jq = anchor
+        h = jq.T @ (jq * weights[:, None])  # Gauss-Newton Hessian in q (log p)
+        u0 = conditional_start(problem, h, problem.coordinates(u_from)[0], j, values[i])
+        trace = levenberg_marquardt(
+            problem.evaluate, u0[None], objective, solver.steps, solver.convergence, quiet
+        )
+        done[i] = True
+        if not (trace.feasible[0] and trace.evaluation.ok[0] and np.isfinite(trace.value[0])):
+            return anchor  # infeasible: the next point starts from the last optimum
+        found[i] = trace.value[0]
+        return trace.u[0], trace.evaluation.jac_log[0]
+
+    compiles = "" if 1 in problem.batches else " (the program for one point compiles)"
+    meter.init(
+        f"profile of {name} (chi2 = sum (res/sigma)^2): {n} grid points outward from "
+        f"the fit{compiles}",
+        total=n,
+        unit="points",
+    )
+    try:
+        at_fit = solve(i_fit, (np.asarray(u_fit, dtype=float), final.jac_log[0]))
+        meter.step(1, f"chi2 {found[i_fit]:.4g}")
+        for side in (range(i_fit + 1, n), range(i_fit - 1, -1, -1)):
+            anchor = at_fit
+            for i in side:
+                anchor = solve(i, anchor)
+                meter.step(int(done.sum()), f"chi2 {found[i]:.4g} at {values[i]:.4g}")
+                best = np.nanmin(np.append(found, chi2_fit))
+                if np.isfinite(found[i]) and found[i] - best > CHI2_95:
+                    break
+    finally:
+        meter.close(f"{int(done.sum())} of {n} grid points fitted")
+    ok = np.isfinite(found)
+    return summarise(name, values[done], found[done], ok[done], float(p_fit[j]), sd, chi2_fit)
+
+
+def conditional_start(problem, h, q_fit, j, value) -> np.ndarray:
+    """Where the profile's fit at ``p_j = value`` starts, from the point ``q_fit`` (the
+    statistics' coordinates, `_problem`) with Gauss-Newton Hessian ``h``: the others
+    moved as the model says they compensate (``dq_o = -H_oo^+ H_oj dq_j``: along a
+    valley, the valley), kept inside their bounds, and no closer to a bound than 0.1 %
+    of their distance from it at ``q_fit`` (a parameter that sits near its bound stays
+    there, rather than being pushed off it)."""
+    free = problem.free
+    q = q_fit.copy()
+    q[j] = value if free[j].signed else np.log(value)
+    others = np.array([k for k in range(len(free)) if k != j], dtype=int)
+    if others.size:
+        dq = (
+            -np.linalg.pinv(h[np.ix_(others, others)], rcond=1e-10)
+            @ h[others, j]
+            * (q[j] - q_fit[j])
+        )
+        q[others] += dq
+    p = np.array([q[k] if c.signed else np.exp(q[k]) for k, c in enumerate(free)])
+    p_from = np.array([q_fit[k] if c.signed else np.exp(q_fit[k]) for k, c in enumerate(free)])
+    for k, c in enumerate(free):
+        if k == j or (c.signed and not math.isfinite(c.hi)):
+            continue  # unbounded
+        # A margin of at least a relative 1e-9: the bound itself has no finite u.
+        tiny = 1e-9 * max(abs(p_from[k]), 1e-300)
+        p[k] = max(p[k], c.lo + max(1e-3 * (p_from[k] - c.lo), tiny))
+        if math.isfinite(c.hi):
+            p[k] = min(p[k], c.hi - max(1e-3 * (c.hi - p_from[k]), tiny))
+    return problem.to_transformed(p)
+
+
+#: A profile whose minimum lies this far (chi2) below the fit's gets a warning.
+PROFILE_BELOW_FIT = 1.0
+
+
+def profile_warnings(profiles) -> list[str]:
+    out = []
+    for pr in profiles:
+        lo, hi = pr["interval_95"]
+        below = pr.get("fit_delta_chi2", 0.0)
+        if below > PROFILE_BELOW_FIT:
+            out.append(
+                f"{pr['parameter']}: its profile reaches a chi2 {below:.3g} below the fit's, at "
+                f"{pr['profile_minimum']:.4g}: the noise model's optimum along it is not the "
+                "fitted value (the fit minimises the study's weighted loss); the interval is "
+                "the profile's"
+            )
+        bad = pr.get("infeasible") or []
+        if bad:
+            out.append(
+                f"{pr['parameter']}: {len(bad)} of the {len(pr['values'])} grid values of its "
+                f"profile could not be solved ({', '.join(f'{v:.4g}' for v in bad)}): left out "
+                "of the profile (infeasible)"
+            )
+        if lo is not None and hi is not None:
+            continue
+        side = {(True, False): "below", (False, True): "above"}.get(
+            (lo is None, hi is None), "on either side"
+        )
+        shown = [("open" if v is None else f"{v:.4g}") for v in (lo, hi)]
+        a, b = ("none" if v is None else f"{v:.4g}" for v in pr["explored"])
+        out.append(
+            f"{pr['parameter']}: the profile likelihood does not bound it {side} within "
+            f"[{a}, {b}] (95 % interval [{shown[0]}, {shown[1]}])"
+        )
+    return out

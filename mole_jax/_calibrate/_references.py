@@ -42,6 +42,8 @@ from ._checks import check_choice, check_positive, is_number
 
 #: Channels a reference may hold, in order, and their units.
 CHANNELS = ("x", "y", "theta", "P", "F", "M")
+#: How many channels a reference has (`CHANNELS`): the last axis of its arrays.
+NUM_CHANNELS = len(CHANNELS)
 CHANNEL_UNITS = {"x": "m", "y": "m", "theta": "rad", "P": "N", "F": "N", "M": "N m"}
 _INPUTS = ("P", "F", "M")  # inputs, not predictions, of an open-loop run
 #: How to treat missing values (empty cells, NaN) in a channel.
@@ -57,42 +59,83 @@ def read_reference_csv(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     """Read a reference trajectory: a CSV with a header row, column ``t`` (s) and any of
     ``x, y, theta, P, F, M`` (SI). Other columns are ignored (a ``trajectory.csv``
     written by ``mole-jax simulate`` works as it is). Raises `ConfigError` naming the
-    file on unreadable files, missing ``t``, no usable column or non-numeric values."""
+    file, and the file's line and the column, on unreadable files, missing ``t``, no
+    usable column, a used column named twice or non-numeric values."""
+    return _read_csv(path)[0]
+
+
+def _read_csv(path: str | pathlib.Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """`read_reference_csv`'s columns, and each data row's line in the file (1-based,
+    as an editor counts them: blank lines and the header included)."""
     path = pathlib.Path(path)
     try:
         with open(path, newline="") as f:
-            rows = list(csv.reader(f))
+            reader = csv.reader(f)
+            # A quoted cell may span lines: a row's line is the one it starts on.
+            rows, lines, start = [], [], 1
+            for row in reader:
+                if row and any(c.strip() for c in row):
+                    rows.append(row)
+                    lines.append(start)
+                start = reader.line_num + 1
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(
             f"{path}: cannot read data file ({getattr(e, 'strerror', None) or e})"
         ) from None
     except csv.Error as e:
         raise ConfigError(f"{path}: not a CSV file ({e})") from None
-    rows = [r for r in rows if r and any(c.strip() for c in r)]
     if not rows:
         raise ConfigError(f"{path}: empty data file")
     header = [h.strip() for h in rows[0]]
     if "t" not in header:
-        raise ConfigError(f"{path}: no column 't' (header: {', '.join(header)})")
+        raise ConfigError(f"{path}: line {lines[0]}: no column 't' (header: {', '.join(header)})")
     used = [c for c in ("t", *CHANNELS) if c in header]
+    for c in used:
+        if header.count(c) > 1:
+            raise ConfigError(
+                f"{path}: line {lines[0]}: column {c} is named {header.count(c)} times in "
+                "the header; name each column once"
+            )
     if len(used) == 1:
-        raise ConfigError(f"{path}: no usable column: need any of {', '.join(CHANNELS)} besides t")
-    out = {name: _column(path, rows, header.index(name), name) for name in used}
-    if out["t"].size == 0:
-        raise ConfigError(f"{path}: no data rows")
-    return out
+        raise ConfigError(
+            f"{path}: line {lines[0]}: no usable column: need any of {', '.join(CHANNELS)} "
+            "besides t"
+        )
+    if len(rows) == 1:
+        raise ConfigError(f"{path}: no data rows (only the header, line {lines[0]})")
+    columns = {name: header.index(name) for name in used}
+    first = [rows[1][j].strip() if j < len(rows[1]) else "" for j in columns.values()]
+    if all(c and not _is_float(c) for c in first):
+        raise ConfigError(
+            f"{path}: line {lines[1]}: no numbers ({', '.join(first)}): a units row? Below "
+            "the header every row holds numbers, in SI units"
+        )
+    out = {name: _column(path, rows, lines, j, name) for name, j in columns.items()}
+    return out, np.asarray(lines[1:])
 
 
-def _column(path: pathlib.Path, rows: list[list[str]], j: int, name: str) -> np.ndarray:
+def _column(
+    path: pathlib.Path, rows: list[list[str]], lines: list[int], j: int, name: str
+) -> np.ndarray:
     """Column ``j`` of the data rows as floats (empty cells are NaN)."""
     values = []
-    for i, row in enumerate(rows[1:], start=2):
+    for k, row in enumerate(rows[1:], start=1):
         cell = row[j].strip() if j < len(row) else ""
         try:
             values.append(float(cell) if cell else math.nan)
         except ValueError:
-            raise ConfigError(f"{path}: line {i}, column {name}: not a number: {cell!r}") from None
+            raise ConfigError(
+                f"{path}: line {lines[k]}, column {name}: not a number: {cell!r}"
+            ) from None
     return np.asarray(values, dtype=float)
+
+
+def _is_float(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
 
 
 @dataclasses.dataclass
@@ -158,12 +201,12 @@ class PreparedReference:
 def prepare_reference(ref: Reference, i: int, warnings: list[str]) -> PreparedReference:
     """Validate reference ``i`` (`ConfigError` naming it) and stack its channels."""
     raw, run = _run(ref.config, i)
-    data, where, default_name = _data(ref.data, i)
+    data, where, default_name, lines = _data(ref.data, i)
     name = ref.name or default_name
     t = _times(data, where)
     present = _channels(ref.channels, data, run.tracking, where, name, warnings)
     check_choice(f"reference {name}: missing", ref.missing, MISSING)
-    _check_columns(data, present, t, where, ref.missing == "error")
+    _check_columns(data, present, t, where, ref.missing == "error", lines)
     check_positive(f"reference {name}: weight", ref.weight, finite=True)
     scales = _user_scales(ref.scales, name)
     obs, mask, scale = _stack(data, present, scales, t.size, where)
@@ -171,8 +214,9 @@ def prepare_reference(ref: Reference, i: int, warnings: list[str]) -> PreparedRe
     listed = _on_jumps(run, t, mask, name, warnings)
     offset = _offset(ref.offset, t, name)
     bias = _bias(ref.bias, present, name)
-    return PreparedReference(name, run, raw, t, obs, mask, scale, float(ref.weight),
-                             tuple(present), listed, offset, bias)  # fmt: skip
+    return PreparedReference(
+        name, run, raw, t, obs, mask, scale, float(ref.weight), tuple(present), listed, offset, bias
+    )
 
 
 def _offset(offset, t: np.ndarray, name: str) -> tuple[float, float] | None:
@@ -181,8 +225,11 @@ def _offset(offset, t: np.ndarray, name: str) -> tuple[float, float] | None:
     if offset is True:
         d = float(np.median(np.diff(t)))
         return (-d, d)
-    ok = (isinstance(offset, list | tuple) and len(offset) == 2
-          and all(is_number(v) and math.isfinite(v) for v in offset))  # fmt: skip
+    ok = (
+        isinstance(offset, list | tuple)
+        and len(offset) == 2
+        and all(is_number(v) and math.isfinite(v) for v in offset)
+    )
     if not ok or not (offset[0] < 0 < offset[1]):
         raise ConfigError(
             f"reference {name}: offset must be true, false or [lower, upper] in s with "
@@ -213,8 +260,9 @@ def _warn_missing(mask, data, present, name, warnings) -> None:
         )
 
 
-def _on_jumps(run: RunConfig, t: np.ndarray, mask: np.ndarray, name: str,
-              warnings: list[str]) -> list[dict]:  # fmt: skip
+def _on_jumps(
+    run: RunConfig, t: np.ndarray, mask: np.ndarray, name: str, warnings: list[str]
+) -> list[dict]:
     """Leave out ``P, F, M`` at samples on a plan jump (see the module docstring); their
     listing."""
     jumps = run.model.driver.jump_times()
@@ -252,13 +300,15 @@ def _run(source: Any, i: int) -> tuple[dict, RunConfig]:
     return raw, load_run(raw, name=label)
 
 
-def _data(source: Any, i: int) -> tuple[dict[str, np.ndarray], str, str]:
-    """The data's columns, how messages name them, and the reference's default name."""
+def _data(source: Any, i: int) -> tuple[dict[str, np.ndarray], str, str, np.ndarray | None]:
+    """The data's columns, how messages name them, the reference's default name, and
+    each row's line in the file (None for data given as arrays)."""
     if isinstance(source, str | pathlib.Path):
-        return read_reference_csv(source), str(source), pathlib.Path(source).stem
+        data, lines = _read_csv(source)
+        return data, str(source), pathlib.Path(source).stem, lines
     if isinstance(source, dict):
         data = {k: np.asarray(v, dtype=float) for k, v in source.items()}
-        return data, f"reference {i} data", f"ref{i}"
+        return data, f"reference {i} data", f"ref{i}", None
     raise ConfigError(f"reference {i}: data must be a CSV path or a dict of arrays")
 
 
@@ -271,8 +321,9 @@ def _times(data: dict, where: str) -> np.ndarray:
     return t
 
 
-def _channels(requested, data: dict, tracking: bool, where: str, name: str,
-              warnings: list[str]) -> list[str]:  # fmt: skip
+def _channels(
+    requested, data: dict, tracking: bool, where: str, name: str, warnings: list[str]
+) -> list[str]:
     """The fitted channels: those requested (default: all present), less an open-loop
     run's inputs."""
     present = [c for c in CHANNELS if c in data]
@@ -297,11 +348,24 @@ def _channels(requested, data: dict, tracking: bool, where: str, name: str,
     return present
 
 
-def _check_columns(data: dict, present: list[str], t: np.ndarray, where: str,
-                   strict: bool) -> None:  # fmt: skip
+def _row(lines: np.ndarray | None, k: int) -> str:
+    """Where data row ``k`` (0-based) is: its line in the file, or its row (1-based) of
+    arrays."""
+    return f"line {int(lines[k])}" if lines is not None else f"row {k + 1}"
+
+
+def _check_columns(
+    data: dict,
+    present: list[str],
+    t: np.ndarray,
+    where: str,
+    strict: bool,
+    lines: np.ndarray | None = None,
+) -> None:
     """Every used column matches ``t``; ``t`` is finite and increasing from >= 0; the
     channels are finite where ``strict`` (else NaN is a missing value), never infinite,
-    and each has at least one value."""
+    and each has at least one value. ``lines``: each row's line in the file, which the
+    messages give (else the row)."""
     for c in ("t", *present):
         v = np.asarray(data[c], dtype=float)
         if v.shape != t.shape:
@@ -315,17 +379,20 @@ def _check_columns(data: dict, present: list[str], t: np.ndarray, where: str,
                 hint = " (times must all be given)"
             elif strict:
                 hint = " (missing = 'error'; 'ignore' leaves them out)"
-            raise ConfigError(f"{where}: column {c} has {what} (first at row {k + 1}){hint}")
+            raise ConfigError(f"{where}: column {c} has {what} (first at {_row(lines, k)}){hint}")
         if c != "t" and not np.isfinite(v).any():
             raise ConfigError(f"{where}: column {c} has no values")
     if not np.all(np.diff(t) > 0):
         k = int(np.argmax(~(np.diff(t) > 0)))
+        again = " again" if t[k + 1] == t[k] else ""
         raise ConfigError(
             f"{where}: column t must be strictly increasing "
-            f"(row {k + 2}: {t[k + 1]:g} after {t[k]:g})"
+            f"({_row(lines, k + 1)}: {t[k + 1]:g}{again} after {t[k]:g})"
         )
     if t[0] < 0:
-        raise ConfigError(f"{where}: column t must be >= 0 (the run starts at t = 0)")
+        raise ConfigError(
+            f"{where}: column t must be >= 0 (the run starts at t = 0; {_row(lines, 0)}: {t[0]:g})"
+        )
 
 
 def _user_scales(scales: dict | None, name: str) -> dict[str, float]:
@@ -339,7 +406,8 @@ def _user_scales(scales: dict | None, name: str) -> dict[str, float]:
 
 def _stack(data: dict, present: list[str], scales: dict, n: int, where: str):
     """``(obs, mask, scale)``: the used channels in the columns of `CHANNELS`."""
-    obs, mask, scale = np.zeros((n, 6)), np.zeros((n, 6)), np.ones(6)
+    obs, mask = np.zeros((n, NUM_CHANNELS)), np.zeros((n, NUM_CHANNELS))
+    scale = np.ones(NUM_CHANNELS)
     for j, c in enumerate(CHANNELS):
         if c not in present:
             continue

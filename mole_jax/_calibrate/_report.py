@@ -51,24 +51,41 @@ def _parameters(doc: dict) -> str:
             if post is None
             else f"{_fmt(post.get('mean'))} &plusmn; {_fmt(post.get('sd'))}"
         )
-        rows.append([
-            f"<code>{html.escape(name)}</code>", _fmt(v, 6), _fmt(e, 3),
-            "&mdash;" if rel is None else f"{rel:.2%}", interval, post_s,
-        ])  # fmt: skip
+        rows.append(
+            [
+                f"<code>{html.escape(name)}</code>",
+                _fmt(v, 6),
+                _fmt(e, 3),
+                "&mdash;" if rel is None else f"{rel:.2%}",
+                interval,
+                post_s,
+            ]
+        )
     return _table(
-        ["parameter", "fitted", "std. error (Gauss-Newton)", "relative", "95 % profile interval",
-         "posterior mean &plusmn; sd"], rows)  # fmt: skip
+        [
+            "parameter",
+            "fitted",
+            "std. error (Gauss-Newton)",
+            "relative",
+            "95 % profile interval",
+            "posterior mean &plusmn; sd",
+        ],
+        rows,
+    )
 
 
 def _correlation(doc: dict) -> str:
     names = doc["correlation"]["parameters"]
     matrix = doc["correlation"]["matrix"]
     rows = []
-    for name, row in zip(names, matrix, strict=True):
+    for i, (name, row) in enumerate(zip(names, matrix, strict=True)):
         cells = [f"<code>{html.escape(name)}</code>"]
-        for v in row:
+        for j, v in enumerate(row):
             if v is None:
                 cells.append("&mdash;")
+                continue
+            if i == j:  # a parameter's correlation with itself: 1 by definition, not news
+                cells.append(f"{v:+.3f}")
                 continue
             strong = abs(v) > _HIGHLIGHT
             shade = int(255 - 120 * min(abs(v), 1.0))
@@ -83,9 +100,17 @@ def _outliers(doc: dict) -> str:
     found = doc.get("outliers") or []
     if not found:
         return "<p>No sample lies beyond the outlier threshold.</p>"
-    rows = [[html.escape(o["reference"]), _fmt(o["t"], 6), o["channel"],
-             f"{_fmt(o['data'], 6)} {o['unit']}", f"{_fmt(o['model'], 6)} {o['unit']}",
-             f"{o['z']:+.1f}"] for o in found[:50]]  # fmt: skip
+    rows = [
+        [
+            html.escape(o["reference"]),
+            _fmt(o["t"], 6),
+            o["channel"],
+            f"{_fmt(o['data'], 6)} {o['unit']}",
+            f"{_fmt(o['model'], 6)} {o['unit']}",
+            f"{o['z']:+.1f}",
+        ]
+        for o in found[:50]
+    ]
     more = f"<p>({len(found) - 50} more in fit.json)</p>" if len(found) > 50 else ""
     return _table(["reference", "t [s]", "channel", "data", "model", "z [robust sd]"], rows) + more
 
@@ -94,8 +119,15 @@ def _jumps(doc: dict) -> str:
     found = doc.get("jump_samples") or []
     if not found:
         return ""
-    rows = [[html.escape(e["reference"]), _fmt(e["t"], 8), ", ".join(e["channels"]),
-             html.escape(e["treatment"])] for e in found]  # fmt: skip
+    rows = [
+        [
+            html.escape(e["reference"]),
+            _fmt(e["t"], 8),
+            ", ".join(e["channels"]),
+            html.escape(e["treatment"]),
+        ]
+        for e in found
+    ]
     return "<h2>Samples on a plan jump</h2>" + _table(
         ["reference", "t [s]", "channels", "treatment"], rows
     )
@@ -105,9 +137,15 @@ def _multistart(doc: dict) -> str:
     ms = doc.get("multistart")
     if not ms:
         return ""
-    rows = [[str(i + 1), _fmt(o["loss"], 6), f"{o['starts']} ({o['converged']} converged)",
-             ", ".join(f"{html.escape(k)} = {_fmt(v)}" for k, v in o["parameters"].items())]
-            for i, o in enumerate(ms["optima"])]  # fmt: skip
+    rows = [
+        [
+            str(i + 1),
+            _fmt(o["loss"], 6),
+            f"{o['starts']} ({o['converged']} converged)",
+            ", ".join(f"{html.escape(k)} = {_fmt(v)}" for k, v in o["parameters"].items()),
+        ]
+        for i, o in enumerate(ms["optima"])
+    ]
     return (
         f"<h2>Multi-start</h2><p>{ms['starts']} starting points; {ms['reached_best']} reached "
         f"the best optimum; {ms['failed']} failed.</p>"
@@ -119,12 +157,26 @@ def _failures(doc: dict) -> str:
     errors = doc.get("analysis_errors") or {}
     if not errors:
         return ""
-    items = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(str(v))}</li>"
-                    for k, v in errors.items())  # fmt: skip
+    items = "".join(
+        f"<li><b>{html.escape(k)}</b>: {html.escape(str(v))}</li>" for k, v in errors.items()
+    )
     return (
         '<h2 class="failed">Analyses that failed</h2><p>The fit and every other result are '
         "written; these are left out (<code>analysis_errors</code> in fit.json):</p>"
         f"<ul>{items}</ul>"
+    )
+
+
+def _pending(doc: dict) -> str:
+    """A note while the profiles are still running (the page is written again with them)."""
+    pending = doc.get("profiles_pending") or []
+    if not pending:
+        return ""
+    names = ", ".join(f"<code>{html.escape(str(n))}</code>" for n in pending)
+    return (
+        f'<p class="pending">The profiles of {names} are still being computed: this page '
+        "is written again with them when they finish (a run stopped before then keeps "
+        "the fit, without them).</p>"
     )
 
 
@@ -133,12 +185,19 @@ def write_report(doc: dict, figures: list[str]) -> str:
     `report_document`) and the figure files beside it."""
     verdict = "converged" if doc["converged"] else "NOT converged"
     settings = doc["settings"]
-    warn = "".join(f"<li>{html.escape(w)}</li>" for w in doc["warnings"]) or "<li>none</li>"
-    figs = "".join(f'<figure><img src="{html.escape(f)}" alt="{html.escape(f)}">'
-                   f"<figcaption>{html.escape(f)}</figcaption></figure>"
-                   for f in figures)  # fmt: skip
-    rms_rows = [[html.escape(ref), c, _fmt(doc["rms_before"][ref][c]), _fmt(v)]
-                for ref, chans in doc["rms_after"].items() for c, v in chans.items()]  # fmt: skip
+    warn = "".join(f"<li>{html.escape(w)}</li>" for w in doc["warnings"]) or (
+        "<li>Every fitted parameter is determined by the data: no warnings.</li>"
+    )
+    figs = "".join(
+        f'<figure><img src="{html.escape(f)}" alt="{html.escape(f)}">'
+        f"<figcaption>{html.escape(f)}</figcaption></figure>"
+        for f in figures
+    )
+    rms_rows = [
+        [html.escape(ref), c, _fmt(doc["rms_before"][ref][c]), _fmt(v)]
+        for ref, chans in doc["rms_after"].items()
+        for c, v in chans.items()
+    ]
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <title>mole_jax calibration: {html.escape(str(doc.get("study", "")))}</title>
@@ -159,7 +218,7 @@ loss {_fmt(doc["loss_initial"])} &rarr; {_fmt(doc["loss_final"])} in {doc["steps
 ({doc["evaluations"]} evaluations), {doc["wall_time_s"]:.1f} s wall. Gauss-Newton decrement
 {_fmt(doc["gauss_newton_decrement"], 3)} (below 0.1 %: no Gauss-Newton step would still
 lower the loss). Units: {html.escape(doc["units"])}.</p>
-{_failures(doc)}
+{_failures(doc)}{_pending(doc)}
 <h2>Parameters</h2>
 {_parameters(doc)}
 <h2>What the data determine, and what they cannot</h2>

@@ -35,6 +35,10 @@ class CalibrationResult:
     - `multistart`: with ``starts > 1``, the starts and the distinct optima found
       (`_multistart`); else None.
     - `profiles`: profile likelihoods (`_profile`), one per profiled parameter.
+    - `profiles_pending`: the parameters whose profiles are still to come: set only in
+      the result that `calibrate` hands its ``on_fit`` before running them (the command
+      writes it as ``fit.json`` first, so that a run stopped during the profiles keeps
+      the fit); empty in the result `calibrate` returns.
     - `sensor`: fitted time offsets (s) and channel biases (channel units) with their
       standard errors, by reference (`Reference.offset`, `Reference.bias`).
     - `analysis_errors`: the secondary analyses that failed (``"statistics"``,
@@ -73,6 +77,7 @@ class CalibrationResult:
     jump_samples: list = dataclasses.field(default_factory=list)
     multistart: dict | None = None
     profiles: list = dataclasses.field(default_factory=list)
+    profiles_pending: list = dataclasses.field(default_factory=list)
     sensor: dict = dataclasses.field(default_factory=dict)
     analysis_errors: dict = dataclasses.field(default_factory=dict)
     phase_wall_s: dict = dataclasses.field(default_factory=dict)
@@ -104,6 +109,7 @@ class CalibrationResult:
                 "jump_samples": self.jump_samples,
                 "multistart": self.multistart,
                 "profiles": self.profiles,
+                "profiles_pending": self.profiles_pending,
                 "sensor": self.sensor,
                 "analysis_errors": self.analysis_errors,
                 "phase_wall_s": self.phase_wall_s,
@@ -135,14 +141,20 @@ def _finite_or_none(v):
     return v if math.isfinite(v) else None
 
 
-def plot_fit(result: CalibrationResult, out: pathlib.Path) -> list[str]:
+def plot_fit(result: CalibrationResult, out: pathlib.Path, fit: bool = True) -> list[str]:
     """Write ``fit_<reference>.png`` (per channel: data, before and after; residuals,
     outliers circled), ``loss_history.png`` and, if any, ``profiles.png`` into ``out``;
-    returns the file names."""
+    returns the file names. ``fit=False``: ``profiles.png`` alone (the others drawn
+    already, from the same fit)."""
     plt = pyplot()
-    files = [_plot_reference(plt, ref, out, [o for o in result.outliers
-                                             if o["reference"] == ref["name"]])
-             for ref in result.references]  # fmt: skip
+    if not fit:
+        return [_plot_profiles(plt, result, out)] if result.profiles else []
+    files = [
+        _plot_reference(
+            plt, ref, out, [o for o in result.outliers if o["reference"] == ref["name"]]
+        )
+        for ref in result.references
+    ]
     if result.profiles:
         files.append(_plot_profiles(plt, result, out))
     fig, a = plt.subplots(figsize=(7, 4), layout="constrained")
@@ -165,24 +177,42 @@ def _plot_profiles(plt, result: CalibrationResult, out: pathlib.Path) -> str:
     n = len(result.profiles)
     cols = min(n, 3)
     rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False,
-                             layout="constrained")  # fmt: skip
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False, layout="constrained"
+    )
     for a, pr in zip(axes.ravel(), result.profiles, strict=False):
         v = np.asarray(pr["values"])
         d = np.array([np.nan if x is None else x for x in pr["delta_chi2"]])
         j = result.names.index(pr["parameter"])
         p, err = float(result.values[j]), result.errors[j]
-        a.plot(v, d, "C0o-", ms=4, label="profile")
+        a.plot(v, d, "o-", color="C0", ms=5, lw=1.2, zorder=2, label="profile (refitted)")
         if err is not None and err > 0:
+            # Above the profile and dashed: where the two agree (a well-determined
+            # parameter) the parabola is drawn over the profile, not hidden under it.
             fine = np.geomspace(v.min(), v.max(), 200)
-            a.plot(fine, (np.log(fine / p) / (err / p)) ** 2, "C1--", lw=1,
-                   label="Gauss-Newton")  # fmt: skip
+            a.plot(
+                fine,
+                (np.log(fine / p) / (err / p)) ** 2,
+                "--",
+                color="C3",
+                lw=2.0,
+                dashes=(4, 2),
+                zorder=3,
+                label="Gauss-Newton parabola",
+            )
         a.axhline(CHI2_95, color="0.3", lw=0.8, ls=":", label="95 % (3.84)")
         lo, hi = pr["interval_95"]
-        a.axvspan(lo if lo is not None else v.min(), hi if hi is not None else v.max(),
-                  color="C0", alpha=0.08)  # fmt: skip
+        a.axvspan(
+            lo if lo is not None else v.min(),
+            hi if hi is not None else v.max(),
+            color="C0",
+            alpha=0.08,
+        )
         a.set_xscale("log")
-        a.set_ylim(0, max(2 * CHI2_95, float(np.nanmax(d)) * 1.05 if np.isfinite(d).any() else 1))
+        top = max(2 * CHI2_95, float(np.nanmax(d)) * 1.05 if np.isfinite(d).any() else 1)
+        # A little below 0: a flat parabola (a poorly determined parameter) lies along
+        # chi2 = 0 and would otherwise be drawn on the axis itself.
+        a.set_ylim(-0.04 * top, top)
         a.set_xlabel(f"{pr['parameter']} [{_unit(pr['parameter'])}]")
         a.set_ylabel("chi2 - chi2_min [-]")
         a.grid(alpha=0.3, which="both")
@@ -211,8 +241,9 @@ def _unit(name: str) -> str:
 
 def _plot_reference(plt, ref: dict, out: pathlib.Path, outliers=()) -> str:
     chans = ref["channels"]
-    fig, ax = plt.subplots(len(chans), 2, figsize=(12, 2.6 * len(chans) + 0.6),
-                           squeeze=False, layout="constrained")  # fmt: skip
+    fig, ax = plt.subplots(
+        len(chans), 2, figsize=(12, 2.6 * len(chans) + 0.6), squeeze=False, layout="constrained"
+    )
     t = ref["t"]
     for i, c in enumerate(chans):
         unit = CHANNEL_UNITS[c]
@@ -229,8 +260,15 @@ def _plot_reference(plt, ref: dict, out: pathlib.Path, outliers=()) -> str:
         a.plot(t, ref["data"][c] - ref["after"][c], ".", ms=3, color="C0", label="after")
         bad = [o for o in outliers if o["channel"] == c]
         if bad:
-            a.plot([o["t"] for o in bad], [o["data_minus_model"] for o in bad], "o", ms=8,
-                   mfc="none", mec="C3", label="outlier")  # fmt: skip
+            a.plot(
+                [o["t"] for o in bad],
+                [o["data_minus_model"] for o in bad],
+                "o",
+                ms=8,
+                mfc="none",
+                mec="C3",
+                label="outlier",
+            )
             a.legend(fontsize=8)
         a.axhline(0.0, color="k", lw=0.8)
         a.set_ylabel(f"data - fit, {c} [{unit}]")

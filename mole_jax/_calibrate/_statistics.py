@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._simulate import SimulationError
+from ._loss import irls_weights
 from ._parameters import Component
 from ._references import CHANNELS, PreparedReference
 
@@ -65,20 +66,12 @@ class Statistics(NamedTuple):
 def _weights(refs: list[PreparedReference], counts: list[float]):
     """Per residual row: ``a = w_r / N_r``, its (reference, channel) group, and whether
     the row is used."""
-    a = np.concatenate([np.full(r.ts.size * 6, r.weight / n)
-                        for r, n in zip(refs, counts, strict=True)])  # fmt: skip
+    a = np.concatenate(
+        [np.full(r.ts.size * 6, r.weight / n) for r, n in zip(refs, counts, strict=True)]
+    )
     group = np.concatenate([i * 6 + np.tile(np.arange(6), r.ts.size) for i, r in enumerate(refs)])
     used = np.concatenate([r.mask.ravel() for r in refs]) > 0
     return a, group, used
-
-
-def _irls_weights(res: np.ndarray, loss: str, delta: float) -> np.ndarray:
-    """``omega = rho'(r) / (2 r)``: 1 for ``"l2"``."""
-    if loss == "huber":
-        return np.where(np.abs(res) <= delta, 1.0, delta / np.maximum(np.abs(res), 1e-300))
-    if loss == "cauchy":
-        return 1.0 / (1.0 + (res / delta) ** 2)
-    return np.ones_like(res)
 
 
 def _residual_variance(res, omega, group, n_p: int) -> np.ndarray:
@@ -91,8 +84,9 @@ def _residual_variance(res, omega, group, n_p: int) -> np.ndarray:
     return sigma2
 
 
-def statistics(jac, res, refs, counts, loss: str, delta: float, p, names,
-               signed=None) -> Statistics:  # fmt: skip
+def statistics(
+    jac, res, refs, counts, loss: str, delta: float, p, names, signed=None
+) -> Statistics:
     """Gauss-Newton sandwich covariance in log parameters (in the parameters themselves
     where ``signed``: sensor offsets and biases), and identifiability warnings."""
     n_p = len(names)
@@ -101,7 +95,7 @@ def statistics(jac, res, refs, counts, loss: str, delta: float, p, names,
     jac, res, a, group = jac[used], res[used], a[used], group[used]
     _check_finite(jac, res, group, refs)
     delta = np.asarray(delta)[used] if np.ndim(delta) else delta
-    omega = _irls_weights(res, loss, delta)
+    omega = irls_weights(np, res, loss, delta)
     sigma2 = _residual_variance(res, omega, group, n_p)
     h = jac.T @ (jac * (a * omega)[:, None])
     score = jac.T @ (a * omega * res)
@@ -129,8 +123,9 @@ def statistics(jac, res, refs, counts, loss: str, delta: float, p, names,
     return Statistics(errors, corr, directions, decrement, warnings, relative)
 
 
-def residual_sigma(res: np.ndarray, refs: list[PreparedReference], counts: list[float],
-                   n_p: int) -> np.ndarray:  # fmt: skip
+def residual_sigma(
+    res: np.ndarray, refs: list[PreparedReference], counts: list[float], n_p: int
+) -> np.ndarray:
     """Per flat residual row, its (reference, channel) group's residual standard
     deviation (as in the covariance; 1 where unused)."""
     _, group, used = _weights(refs, counts)

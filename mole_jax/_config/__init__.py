@@ -1,6 +1,11 @@
 """Run configurations: the key registry, validation, and building models from keys."""
 
 from .._errors import ConfigError as ConfigError
+from ._assemble import (
+    Members as Members,
+    RunConfig as RunConfig,
+    default_save_interval as default_save_interval,
+)
 from ._build import (
     PROFILES as PROFILES,
     Structure as Structure,
@@ -17,10 +22,7 @@ from ._keys import (
     sweepable_keys as sweepable_keys,
 )
 from ._load import (
-    Members as Members,
-    RunConfig as RunConfig,
     Values as Values,
-    default_save_interval as default_save_interval,
     load_members as load_members,
     load_run as load_run,
     read_toml as read_toml,

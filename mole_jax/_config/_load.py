@@ -14,73 +14,34 @@ names the file, the key and what is allowed; errors about one member of a batch 
 
 import copy
 import dataclasses
-import functools
-import math
 import pathlib
 import tomllib
 from typing import Any
 
-import jax
 import numpy as np
 
-from .._adjoint import ADJOINTS
 from .._errors import ConfigError, check_known
-from .._outputs import scales
 from .._plan import radius_from_dls
-from .._simulate import SolverConfig, save_times
 from . import _values as check
-from ._build import Structure, build_model
+from ._assemble import (
+    Members,
+    RunConfig,
+    _build_batch,
+    _build_one,
+    _drive_bars,
+    _finish,
+    _finite,
+)
+from ._build import Structure
 from ._keys import (
     BY_NAME,
-    DEFAULT_MAX_SAVE_INTERVALS,
     KEYS,
-    MAX_SAVED_TIMES,
-    SOLVERS,
     TABLES,
     TOP_LEVEL,
     Key,
     table_keys,
 )
 from ._values import MemberError
-
-
-@dataclasses.dataclass(frozen=True)
-class RunConfig:
-    """A validated run: everything `simulate` needs, plus the resolved configuration."""
-
-    name: str
-    model: Any  # Model
-    ts: np.ndarray  # s, save times; ts[-1] is the end of the run
-    solver: SolverConfig
-    resolved: dict  # every key with its value, defaults filled in
-    tracking: bool  # PD tracking (True) or open-loop drive
-    structure: Structure
-
-    @property
-    def duration(self) -> float:
-        return float(self.ts[-1])
-
-
-@dataclasses.dataclass(frozen=True)
-class Members:
-    """A validated batch of runs of one structure (a sweep's members).
-
-    ``model`` is one `Model` whose leaves have a leading axis of ``size``; the other
-    arrays are per member. ``resolved`` is member 0's resolved configuration.
-    """
-
-    size: int
-    structure: Structure
-    model: Any  # Model, batched
-    duration: np.ndarray  # s
-    rtol: np.ndarray
-    atol: np.ndarray
-    save_interval: float | None  # s, if the configuration gives one (all members alike)
-    path_length: np.ndarray  # m (NaN for open-loop runs)
-    warnings: list[list[str]]
-    resolved: dict
-    solver: SolverConfig
-
 
 # --------------------------------------------------------------------------------------
 # Reading
@@ -314,7 +275,9 @@ def _derive(given: _Given, structure: Structure, v: dict) -> None:
         lateral, axial = ("soil.slope_lateral", "soil.slope_axial")
     if given.present("soil.k2_over_k1"):
         ratio = given.get(BY_NAME["soil.k2_over_k1"])
-        v[lateral] = ratio.reshape(-1, *(1,) * (v[axial].ndim - 1)) * v[axial]
+        with np.errstate(over="ignore"):
+            v[lateral] = ratio.reshape(-1, *(1,) * (v[axial].ndim - 1)) * v[axial]
+        _finite(lateral, v[lateral], f"soil.k2_over_k1 * {axial}", True)
     elif lateral not in v:
         raise ConfigError(f"soil.model = {soil!r} needs {lateral} (or soil.k2_over_k1)")
     elif soil in ("layered", "table") and v[lateral].shape[1] != v[axial].shape[1]:
@@ -339,7 +302,10 @@ def _size(v: dict, overrides) -> int:
     return len(next(iter(overrides.values()))) if overrides else 1
 
 
-def _load(raw: dict, overrides: dict[str, list] | None, label: str):
+def _validate(raw: dict, overrides: dict[str, list] | None):
+    """``(structure, name, given, v, size)``: ``raw``'s structure and name, the keys it and
+    the ``overrides`` give, and every primary value resolved and checked (``(members,
+    ...)`` arrays; ``size`` members)."""
     structure, name = _structure(raw)
     for key in overrides or {}:
         if key not in BY_NAME:
@@ -347,7 +313,11 @@ def _load(raw: dict, overrides: dict[str, list] | None, label: str):
     given = _Given(raw, overrides, structure.soil_model)
     _exclusive(given, structure)
     v = _resolve(given, structure)
-    size = _size(v, overrides)
+    return structure, name, given, v, _size(v, overrides)
+
+
+def _load(raw: dict, overrides: dict[str, list] | None, label: str):
+    structure, name, given, v, size = _validate(raw, overrides)
     batched = overrides is not None
     # Members' arrays broadcast to (size, ...); one run's squeezed to its own shape.
     if batched:
@@ -385,251 +355,10 @@ def resolve_values(base: dict, overrides: dict[str, list] | None = None) -> Valu
     """Validate ``base`` with members' values of some keys (as `load_members`) and return
     their primary values, unbuilt."""
     raw = _without_alternatives(base, overrides or {})
-    structure, _ = _structure(raw)
-    for key in overrides or {}:
-        if key not in BY_NAME:
-            raise ConfigError(f"unknown key {key}")
-    given = _Given(raw, overrides, structure.soil_model)
-    _exclusive(given, structure)
-    v = _resolve(given, structure)
-    size = _size(v, overrides)
+    structure, _, given, v, size = _validate(raw, overrides)
     v = {k: np.broadcast_to(a, (size, *a.shape[1:])) for k, a in v.items()}
     if given.present("drive.thrust_bar") or given.present("drive.torque_bar"):
         _, sc, _ = _build_batch(structure, v)
         v = _drive_bars(given, v, sc, True)
     names = frozenset(k.name for k in KEYS if given.present(k.name))
     return Values(structure=structure, v=v, given=names, size=size)
-
-
-def _model_and_scales(structure: Structure, v: dict):
-    """The model, its `scales` and, where it tracks a plan, the plan's length (m) and
-    duration (s): computed here, in the one compiled program, not by eager operations
-    that would each compile on first use."""
-    model = build_model(structure, v)
-    plan = model.driver.plan if structure.tracking else None
-    lengths = None if plan is None else (plan.length, plan.duration)
-    return model, scales(model), lengths
-
-
-# One compiled program builds the model (a few dozen small eager ops would each compile
-# on first use: 1.1 s for a first 10,000-member sweep in a process, 0.18 s compiled), and
-# one run is built by the same compiled arithmetic as a batch, so both agree to the bit.
-_build_one = jax.jit(_model_and_scales, static_argnums=0)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _build_batch(structure: Structure, v: dict):
-    return jax.vmap(functools.partial(_model_and_scales, structure))(v)
-
-
-def _drive_bars(given: _Given, v: dict, sc, batched: bool) -> dict:
-    """``drive.thrust_bar = P / (k1 L_B)`` and ``drive.torque_bar = tau / G_r``."""
-    v = dict(v)
-    shape = (lambda a: a) if batched else (lambda a: a[0])
-    if given.present("drive.thrust_bar"):
-        pbar = shape(given.get(BY_NAME["drive.thrust_bar"]))
-        k_ref = np.asarray(sc.k1)
-        bad = (pbar != 0) & ~(k_ref > 0)
-        if np.any(bad):
-            raise MemberError(
-                "drive.thrust_bar needs a positive reference stiffness k1; give drive.thrust",
-                int(np.argmax(bad)) if batched else None,
-            )
-        v["drive.thrust"] = pbar * k_ref * np.asarray(v["robot.length"])
-    if given.present("drive.torque_bar"):
-        mbar = shape(given.get(BY_NAME["drive.torque_bar"]))
-        g_r = np.asarray(sc.g_r)
-        bad = (mbar != 0) & ~(g_r > 0)
-        if np.any(bad):
-            raise MemberError(
-                "drive.torque_bar needs a positive torsional stiffness G_r at the start; "
-                "give drive.torque in N m",
-                int(np.argmax(bad)) if batched else None,
-            )
-        v["drive.torque"] = mbar * g_r
-    return v
-
-
-def _finish(raw, given, structure, name, label, v, model, sc, lengths, size, batched):
-    solver_t = raw.get("solver", {})
-    tracking = structure.tracking
-    if tracking:
-        path_length, duration = map(np.asarray, lengths)
-        if given.present("plan.duration"):
-            duration = np.broadcast_to(v["plan.duration"], np.shape(duration))
-        warnings = _plan_warnings(v, size, batched)
-    else:
-        duration = np.asarray(v["drive.duration"])
-        path_length = np.full(np.shape(duration), np.nan)
-        warnings = [[] for _ in range(size)]
-    t1 = np.asarray(sc.t1)
-    interval = None
-    if "save_interval" in solver_t:
-        interval = float(
-            check.numbers(
-                BY_NAME["solver.save_interval"], [solver_t["save_interval"]], is_list=False
-            )[0]
-        )
-    resolved = _resolved(
-        raw,
-        given,
-        structure,
-        name,
-        label,
-        v,
-        duration,
-        path_length,
-        warnings,
-        interval,
-        t1,
-        batched,
-    )
-    adjoint = check.choice(
-        BY_NAME["solver.adjoint"], solver_t.get("adjoint", BY_NAME["solver.adjoint"].default)
-    )
-    solver = SolverConfig(
-        solver=SOLVERS[structure.method](),
-        rtol=float(np.ravel(v["solver.rtol"])[0]),
-        atol=float(np.ravel(v["solver.atol"])[0]),
-        max_steps=structure.max_steps,
-        adjoint=ADJOINTS[adjoint](),
-    )
-    if batched:
-        return Members(
-            size=size,
-            structure=structure,
-            model=model,
-            duration=duration,
-            rtol=np.asarray(v["solver.rtol"]),
-            atol=np.asarray(v["solver.atol"]),
-            save_interval=interval,
-            path_length=path_length,
-            warnings=warnings,
-            resolved=resolved,
-            solver=solver,
-        )
-    interval = resolved["solver"]["save_interval"]
-    duration = float(duration)
-    if duration / interval > MAX_SAVED_TIMES:
-        raise ConfigError(
-            f"solver.save_interval = {interval:g} s gives {duration / interval:.3g} saved "
-            f"times; use a larger interval (at most {MAX_SAVED_TIMES:.0e} saved times)"
-        )
-    return RunConfig(
-        name=resolved["name"],
-        model=model,
-        ts=save_times(duration, interval),
-        solver=solver,
-        resolved=resolved,
-        tracking=tracking,
-        structure=structure,
-    )
-
-
-def default_save_interval(t1: float, duration: float) -> float:
-    """``t1/10``, but at most `DEFAULT_MAX_SAVE_INTERVALS` intervals over the run."""
-    return max(t1 / 10, duration / DEFAULT_MAX_SAVE_INTERVALS)
-
-
-def _plan_warnings(v: dict, size: int, batched: bool) -> list[list[str]]:
-    kickoff, radius, angle, total = np.broadcast_arrays(
-        *(
-            np.atleast_1d(v[k])
-            for k in ("plan.kickoff_depth", "plan.radius", "plan.angle_deg", "plan.total_depth")
-        )
-    )
-    arc_end = kickoff + radius * np.sin(np.radians(np.abs(angle)))
-    out = [[] for _ in range(size)]
-    for i in np.flatnonzero(total < arc_end):
-        out[i].append(
-            f"plan.total_depth ({total[i]:g} m) lies within the arc, which ends at "
-            f"{arc_end[i]:.6g} m depth: the plan has no tangent hold and ends there"
-        )
-    return out
-
-
-def _py(a) -> Any:
-    a = np.asarray(a)
-    return a.tolist() if a.ndim else float(a)
-
-
-def _resolved(
-    raw, given, structure, name, label, v, duration, path_length, warnings, interval, t1, batched
-) -> dict:
-    """The resolved configuration of member 0 (every key with its value), for
-    ``summary.json`` and a sweep's attributes."""
-    first = (lambda a: np.asarray(a)[0]) if batched else (lambda a: a)
-    out: dict[str, Any] = {}
-    out["name"] = name if name is not None else pathlib.Path(label).stem
-    if not isinstance(out["name"], str):
-        raise ConfigError(f"name must be a string, got {out['name']!r}")
-    g_raw = raw.get("gravity", BY_NAME["gravity"].default)
-    if "gravity" in given.overrides:
-        g_raw = given.overrides["gravity"][0]
-    out["gravity"] = g_raw if isinstance(g_raw, str) else _py(first(v["gravity"]))
-    out["robot"] = {k: _py(first(v[f"robot.{k}"])) for k in table_keys("robot")}
-    soil = {"model": structure.soil_model}
-    for k in table_keys("soil", structure.soil_model):
-        name_k = f"soil.{k}"
-        if name_k in v:
-            soil[k] = _py(first(v[name_k]))
-        elif name_k == "soil.k2_over_k1" and given.present(name_k):
-            soil[k] = _py(given.get(BY_NAME[name_k])[0])
-    soil["projection"], soil["memory"] = structure.projection, structure.memory
-    out["soil"] = soil
-    out["damping"] = {k: _py(first(v[f"damping.{k}"])) for k in table_keys("damping")}
-    d0 = float(first(duration))
-    if structure.tracking:
-        out["control"] = {
-            "kp": _py(first(v["control.kp"])),
-            "kd": _py(first(v["control.kd"])),
-            "actuation": structure.actuation,
-        }
-        plan = {
-            k: _py(first(v[f"plan.{k}"]))
-            for k in ("kickoff_depth", "radius", "angle_deg", "total_depth", "speed")
-        }
-        plan["dls"] = 30.0 * 180.0 / math.pi / plan["radius"]
-        plan["duration"] = d0
-        plan["path_length"] = float(first(path_length))
-        plan["warnings"] = warnings[0]
-        out["plan"] = {
-            k: plan[k]
-            for k in (
-                "kickoff_depth",
-                "radius",
-                "dls",
-                "angle_deg",
-                "total_depth",
-                "speed",
-                "duration",
-                "path_length",
-                "warnings",
-            )
-        }
-    else:
-        drive = {}
-        for bar, primary in (("thrust_bar", "thrust"), ("torque_bar", "torque")):
-            if given.present(f"drive.{bar}"):
-                drive[bar] = _py(given.get(BY_NAME[f"drive.{bar}"])[0])
-            drive[primary] = _py(first(v[f"drive.{primary}"]))
-            if primary == "thrust":
-                drive["lateral"] = _py(first(v["drive.lateral"]))
-        drive["duration"] = d0
-        out["drive"] = drive
-    t1_0 = float(first(t1))
-    if interval is None:
-        if not (math.isfinite(t1_0) and t1_0 > 0):
-            raise ConfigError(
-                "solver.save_interval must be given: the default t1/10 needs a positive "
-                "reference axial stiffness"
-            )
-        interval = default_save_interval(t1_0, d0)
-    out["solver"] = {
-        "method": structure.method,
-        "rtol": _py(first(v["solver.rtol"])),
-        "atol": _py(first(v["solver.atol"])),
-        "max_steps": structure.max_steps,
-        "save_interval": interval,
-    }
-    return out

@@ -111,15 +111,19 @@ def choice(key: Key, value: Any) -> str:
     return value
 
 
+#: The largest integer a key takes: the solver counts its steps in a 64-bit integer, and
+#: a larger step budget fails in the solve, after the configuration was accepted.
+MAX_INTEGER = 2**63 - 1
+
+
 def integer(key: Key, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not key.bounds.contains(value):
-        raise ConfigError(f"{key.name} must be a positive integer, got {value!r}")
-    return value
-
-
-def string(key: Key, value: Any) -> str:
-    if not isinstance(value, str):
-        raise ConfigError(f"{key.name} must be a string, got {value!r}")
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int)
+        or not key.bounds.contains(value)
+        or value > MAX_INTEGER
+    ):
+        raise ConfigError(f"{key.name} must be a positive integer below 2**63, got {value!r}")
     return value
 
 

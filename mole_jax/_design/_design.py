@@ -15,6 +15,10 @@ from ._optimise import Scaled, StartResult, multipliers, run_start, starting_poi
 from ._problem import DesignProblem
 from ._study import DesignStudy
 
+#: The largest KKT residual (of the scaled problem: `mole_jax._design._optimise.multipliers`)
+#: at which a feasible SLSQP optimum counts as converged.
+KKT_TOLERANCE = 1e-3
+
 
 @dataclasses.dataclass
 class DesignResult:
@@ -50,7 +54,7 @@ class DesignResult:
         return design_config(self.study, self.x_start if start else self.x, scenario)
 
     def to_dict(self) -> dict:
-        from .. import __version__
+        from .._version import __version__
 
         study = self.study
         variables = []
@@ -248,6 +252,65 @@ def _bound_prices(study, problem, scaled, mult, u) -> list:
     return out
 
 
+def _run_starts(study, problem, ev0, scaled, u_starts, progress) -> list:
+    """`run_start` from each start, one after another (``scaled`` serving them all), or
+    as the lanes of one `lockstep` batch where the study asks for it."""
+    if len(u_starts) == 1 or not study.lockstep:
+        results = []
+        for i, u0 in enumerate(u_starts):
+            label = f"start {i + 1}/{len(u_starts)}, " if len(u_starts) > 1 else ""
+            progress.init(f"optimising {label}".rstrip(", "), None)
+            r = run_start(scaled, u0, progress=progress, label=label)
+            progress.close(
+                f"{study.objective} {r.objective:.6g}" + ("" if r.feasible else " (infeasible)")
+            )
+            results.append(r)
+        return results
+    # Every start its own lane, their evaluations one batched call (`lockstep`).
+    lanes = [Scaled(problem, ev0) for _ in u_starts]
+
+    def job(lane, u0):
+        def run(evaluate):
+            lanes[lane].evaluate_fn = evaluate
+            return run_start(lanes[lane], u0)
+
+        return run
+
+    with progress.phase(f"optimising from {len(u_starts)} starts in lockstep"):
+        results = lockstep(problem, [job(i, u0) for i, u0 in enumerate(u_starts)])
+    for i, r in enumerate(results):
+        state = "" if r.feasible else " (infeasible)"
+        progress.message(f"start {i + 1}: {study.objective} {r.objective:.6g}{state}")
+    return results
+
+
+def _best(study, results) -> int:
+    """The index of the best result: feasible first, then not failed, then the best
+    objective."""
+    return min(
+        range(len(results)),
+        key=lambda i: (
+            not results[i].feasible,
+            results[i].failed,
+            study.sense * results[i].objective if math.isfinite(results[i].objective) else math.inf,
+        ),
+    )
+
+
+def _status(r, mult) -> tuple[bool, str]:
+    """Whether the best start converged, and the sentence that says so or why not."""
+    if r.success and r.feasible and mult.residual < KKT_TOLERANCE:
+        return True, "converged: feasible, SLSQP finished, KKT conditions hold"
+    why = []
+    if not r.feasible:
+        why.append(f"infeasible (largest violation {r.violation:.3g} of a bound's scale)")
+    if not r.success:
+        why.append(f"SLSQP: {r.message}")
+    if mult.residual >= KKT_TOLERANCE:
+        why.append(f"KKT residual {mult.residual:.2g}")
+    return False, "not converged: " + "; ".join(why)
+
+
 def design(study: DesignStudy, *, progress: AbstractProgressMeter | None = None) -> DesignResult:
     """Optimise ``study`` (`mole_jax.load_design`): SLSQP from each start through the
     study's smoothing temperatures; the best feasible start is the result.
@@ -273,41 +336,8 @@ def design(study: DesignStudy, *, progress: AbstractProgressMeter | None = None)
             f"{'; '.join(bad)}: no design to start from"
         )
     scaled = Scaled(problem, ev0)
-    if len(u_starts) == 1 or not study.lockstep:
-        results = []
-        for i, u0 in enumerate(u_starts):
-            label = f"start {i + 1}/{len(u_starts)}, " if len(u_starts) > 1 else ""
-            progress.init(f"optimising {label}".rstrip(", "), None)
-            r = run_start(scaled, u0, progress=progress, label=label)
-            progress.close(
-                f"{study.objective} {r.objective:.6g}" + ("" if r.feasible else " (infeasible)")
-            )
-            results.append(r)
-    else:
-        # Every start its own lane, their evaluations one batched call (`lockstep`).
-        lanes = [Scaled(problem, ev0) for _ in u_starts]
-
-        def job(lane, u0):
-            def run(evaluate):
-                lanes[lane].evaluate_fn = evaluate
-                return run_start(lanes[lane], u0)
-
-            return run
-
-        with progress.phase(f"optimising from {len(u_starts)} starts in lockstep"):
-            results = lockstep(problem, [job(i, u0) for i, u0 in enumerate(u_starts)])
-        for i, r in enumerate(results):
-            state = "" if r.feasible else " (infeasible)"
-            progress.message(f"start {i + 1}: {study.objective} {r.objective:.6g}{state}")
-    order = sorted(
-        range(len(results)),
-        key=lambda i: (
-            not results[i].feasible,
-            results[i].failed,
-            study.sense * results[i].objective if math.isfinite(results[i].objective) else math.inf,
-        ),
-    )
-    best = order[0]
+    results = _run_starts(study, problem, ev0, scaled, u_starts, progress)
+    best = _best(study, results)
     r = results[best]
     with progress.phase("multipliers and sensitivities"):
         scaled.set_temperature(study.temperature[-1])
@@ -317,19 +347,8 @@ def design(study: DesignStudy, *, progress: AbstractProgressMeter | None = None)
         metrics_start = {m: ev0.exact[j].tolist() for j, m in enumerate(problem.metrics)}
         constraints = _constraint_report(study, problem, scaled, mult, ev, metrics)
         sens = _sensitivity_report(study, problem, scaled, mult, r.u)
-    converged = bool(r.success and r.feasible and mult.residual < 1e-3)
     bound_prices = _bound_prices(study, problem, scaled, mult, r.u)
-    if converged:
-        status = "converged: feasible, SLSQP finished, KKT conditions hold"
-    else:
-        why = []
-        if not r.feasible:
-            why.append(f"infeasible (largest violation {r.violation:.3g} of a bound's scale)")
-        if not r.success:
-            why.append(f"SLSQP: {r.message}")
-        if mult.residual >= 1e-3:
-            why.append(f"KKT residual {mult.residual:.2g}")
-        status = "not converged: " + "; ".join(why)
+    converged, status = _status(r, mult)
     x_start = problem.x_of(u_starts[0])
     return DesignResult(
         study=study,

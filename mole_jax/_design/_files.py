@@ -151,11 +151,9 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def design_html(doc: dict, figures: list[str]) -> str:
-    """``design.html`` from ``design.json``'s content."""
-    o = doc["objective"]
-    verdict = "converged" if doc["converged"] else "not converged"
-    var_rows = [
+def _variable_rows(doc: dict) -> list[list[str]]:
+    """The variables table's rows: bounds, start, optimum."""
+    return [
         [
             f"<code>{html.escape(v['name'])}</code>",
             html.escape(v["unit"]),
@@ -166,7 +164,11 @@ def design_html(doc: dict, figures: list[str]) -> str:
         ]
         for v in doc["variables"]
     ]
-    con_rows = [
+
+
+def _constraint_rows(doc: dict) -> list[list[str]]:
+    """The constraints table's rows: bound, values, price."""
+    return [
         [
             f"<code>{c['metric']}</code>",
             " and ".join(
@@ -184,7 +186,11 @@ def design_html(doc: dict, figures: list[str]) -> str:
         ]
         for c in doc["constraints"]
     ]
-    sens_rows = [
+
+
+def _sensitivity_rows(doc: dict) -> list[list[str]]:
+    """The sensitivities table's rows."""
+    return [
         [
             f"<code>{s['key']}</code>",
             _fmt(s["value"]),
@@ -194,7 +200,11 @@ def design_html(doc: dict, figures: list[str]) -> str:
         ]
         for s in doc["sensitivities"]
     ]
-    start_rows = [
+
+
+def _start_rows(doc: dict) -> list[list[str]]:
+    """The starts table's rows, the best one marked."""
+    return [
         [
             str(i + 1),
             _fmt(s["objective"]),
@@ -207,6 +217,12 @@ def design_html(doc: dict, figures: list[str]) -> str:
         ]
         for i, s in enumerate(doc["starts"])
     ]
+
+
+def design_html(doc: dict, figures: list[str]) -> str:
+    """``design.html`` from ``design.json``'s content."""
+    o = doc["objective"]
+    verdict = "converged" if doc["converged"] else "not converged"
     errors = "".join(
         f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>"
         for k, v in doc.get("output_errors", {}).items()
@@ -228,10 +244,12 @@ def design_html(doc: dict, figures: list[str]) -> str:
         f"optimum. KKT residual {_fmt(doc['kkt_residual'], 2)}.</p>",
         f"<ul>{errors}</ul>" if errors else "",
         "<h2>Variables</h2>",
-        _table(["variable", "unit", "bounds", "start", "optimum", "at bound"], var_rows),
+        _table(["variable", "unit", "bounds", "start", "optimum", "at bound"], _variable_rows(doc)),
         "<h2>Constraints</h2><p>Values are the exact metrics of the optimum, per scenario. The "
         "price is d(objective*)/d(bound): what relaxing the bound by one unit gains.</p>",
-        _table(["metric", "bound", "value(s)", "satisfied", "active", "price"], con_rows),
+        _table(
+            ["metric", "bound", "value(s)", "satisfied", "active", "price"], _constraint_rows(doc)
+        ),
         "<h2>Sensitivities</h2><p>d(objective*)/d(key) at the optimum with the design "
         "re-optimised (envelope theorem), per unit of the key and per relative change.</p>",
         _table(
@@ -242,7 +260,7 @@ def design_html(doc: dict, figures: list[str]) -> str:
                 f"d obj*/d key [{unit} per unit]",
                 f"d obj*/d log key [{unit}]",
             ],
-            sens_rows,
+            _sensitivity_rows(doc),
         ),
         "<h2>Starts</h2>",
         _table(
@@ -256,7 +274,7 @@ def design_html(doc: dict, figures: list[str]) -> str:
                 "wall [s]",
                 "",
             ],
-            start_rows,
+            _start_rows(doc),
         ),
         "<h2>Figures</h2>",
         *(f"<p><img src='{html.escape(f)}' alt='{html.escape(f)}'></p>" for f in figures),

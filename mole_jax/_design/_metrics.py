@@ -1,8 +1,8 @@
 """The run metrics of ``summary.json`` as traced functions, exact and smooth.
 
-A design optimises the metrics a run reports (`mole_jax._run.METRIC_DEFINITIONS`), so
-the traced values here are those metrics, computed from the same saved outputs, and a
-test holds them equal to `mole_jax._run.metrics` of a run.
+A design optimises the metrics a run reports (`mole_jax._run.METRIC_DEFINITIONS`): the
+exact values here are `mole_jax._run.batch_metrics` itself, traced (``xp=jax.numpy``),
+and a test holds them equal to `mole_jax._run.metrics` of a run.
 
 **Smooth surrogates.** A maximum over the saved times is not differentiable where the
 maximum moves from one saved time to another, which a gradient-based optimiser meets
@@ -17,15 +17,16 @@ the maximum and it exceeds it by at most ``tau log N`` (``N`` saved times; by ab
 ``smax <= bound`` is therefore conservative: the exact maximum satisfies it too. The
 design reports the exact metrics of its result.
 
-The tracking error's square is computed from its components: the distance itself has
-no derivative where it is 0 (at the start of every run), and ``d sqrt`` there would put
-NaN into every derivative.
+The surrogate of the largest tracking error runs over its square, computed from its
+components: the distance itself has no derivative where it is 0 (at the start of every
+run), and ``d sqrt`` there would put NaN into every derivative.
 """
 
 import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._outputs import P_THRESHOLD
+from .._run import batch_metrics
 
 #: Metrics that are maxima over the saved times: optimised through `smooth_max`.
 MAXIMA = (
@@ -70,10 +71,6 @@ def smooth_max(a: Array, tau: Array, mask: Array | None = None) -> Array:
     return m[..., 0] + tau * jnp.log(jnp.sum(jnp.exp(z), axis=-1))
 
 
-def _exact_max(a: Array, mask: Array) -> Array:
-    return jnp.max(jnp.where(mask, a, -jnp.inf), axis=-1)
-
-
 def _samples(o: dict[str, Array], name: str) -> tuple[Array, Array]:
     """The saved values a maximum metric runs over, and where they are defined."""
     if name == "max_error":
@@ -92,40 +89,26 @@ def _samples(o: dict[str, Array], name: str) -> tuple[Array, Array]:
     return jnp.where(jnp.isfinite(a), a, 0.0), jnp.isfinite(a)
 
 
-def metric(o: dict[str, Array], name: str, tau: Array | None = None) -> Array:
-    """Metric ``name`` of one run's outputs (`mole_jax.outputs`, saved times on the last
-    axis): exact where ``tau`` is None, else the smooth surrogate of a maximum at
-    temperature ``tau`` (the metric's unit; the smooth metrics are their own
-    surrogates)."""
-    if name in MAXIMA:
-        a, mask = _samples(o, name)
-        if name == "max_error":
-            # The surrogate runs over the squared error, whose temperature is 2 e tau.
-            if tau is None:
-                return jnp.sqrt(_exact_max(a, mask))
-            # Smoothing e^2 at 2 e tau smooths e at about tau. The temperature is part of
-            # the surrogate and is differentiated with it (a derivative without it would
-            # not be the surrogate's); kept >= tau, the square root never sees 0.
-            e = jnp.sqrt(jnp.maximum(_exact_max(a, mask), tau**2))
-            return jnp.sqrt(smooth_max(a, 2 * e * tau, mask))
-        return _exact_max(a, mask) if tau is None else smooth_max(a, tau, mask)
-    if name == "final_x":
-        return o["x"][..., -1]
-    if name == "final_y":
-        return o["y"][..., -1]
-    if name == "final_theta":
-        return o["theta"][..., -1]
-    if name == "final_theta_deg":
-        return jnp.rad2deg(o["theta"][..., -1])
-    if name == "mean_Rc_over_R":
-        return jnp.mean(o["Rc_over_R"], axis=-1)
-    if name == "rms_error":
-        e2 = (o["x_ref"] - o["x"]) ** 2 + (o["y_ref"] - o["y"]) ** 2
-        return jnp.sqrt(jnp.mean(e2, axis=-1))
-    if name == "work":
-        return o["work"][..., -1]
-    if name == "dissipation":
-        return o["dissipation"][..., -1]
-    if name == "duration":
-        return o["t"][..., -1]
-    raise KeyError(name)
+def exact_metrics(o: dict[str, Array]) -> dict[str, Array]:
+    """Every metric of `METRICS`, exact, of a block of runs' outputs (`mole_jax.outputs`,
+    saved times on the last axis): `mole_jax._run.batch_metrics`, traced, and
+    ``duration``."""
+    return {**batch_metrics(o, xp=jnp), "duration": o["t"][..., -1]}
+
+
+def metric(o: dict[str, Array], name: str, tau: Array) -> Array:
+    """The smooth surrogate of metric ``name`` of a block of runs' outputs: a maximum at
+    temperature ``tau`` (the metric's unit), any other metric exact (it is its own
+    surrogate; `exact_metrics`)."""
+    if name not in MAXIMA:
+        return exact_metrics(o)[name]
+    a, mask = _samples(o, name)
+    if name == "max_error":
+        # The surrogate runs over the squared error. Smoothing e^2 at 2 e tau smooths e at
+        # about tau. The temperature is part of the surrogate and is differentiated with
+        # it (a derivative without it would not be the surrogate's); kept >= tau, the
+        # square root never sees 0.
+        peak = jnp.max(jnp.where(mask, a, -jnp.inf), axis=-1)
+        e = jnp.sqrt(jnp.maximum(peak, tau**2))
+        return jnp.sqrt(smooth_max(a, 2 * e * tau, mask))
+    return smooth_max(a, tau, mask)

@@ -10,8 +10,8 @@ the study's program, and bounds are data: one compiled program serves the whole 
 
 The points run one after another, not as one batch of lanes (`lockstep`): a lockstep
 batch runs at the pace of its stiffest lane, and a front's points have no good
-independent starts; measured on study (c), the batch was slower and reached fewer
-feasible points (``docs/design.md``).
+independent starts; on study (c) the batch is slower and reaches fewer feasible points
+(``docs/design.md``).
 """
 
 import dataclasses
@@ -43,21 +43,32 @@ class ParetoResult:
     compile_s: float
 
 
+class ParetoArgumentError(DesignError):
+    """A `pareto` argument that cannot be used: ``argument`` (``"metric"`` or
+    ``"points"``) and ``detail``, what is wrong with it; the message names both."""
+
+    def __init__(self, argument: str, value, detail: str):
+        super().__init__(f"pareto: {argument} = {value!r}: {detail}")
+        self.argument, self.value, self.detail = argument, value, detail
+
+
 def pareto(study: DesignStudy, metric: str, points: int, *, progress=None) -> ParetoResult:
     """Trace the front of ``study``'s objective against ``metric`` (see the module
     docstring) with ``points`` points, ends included."""
     if metric not in METRICS:
-        raise DesignError(f"--pareto: unknown metric {metric!r}; metrics: {', '.join(METRICS)}")
+        raise ParetoArgumentError(
+            "metric", metric, f"unknown metric; metrics: {', '.join(METRICS)}"
+        )
     if points < 2:
-        raise DesignError(f"--points must be at least 2, got {points}")
+        raise ParetoArgumentError("points", points, "must be at least 2")
     if metric == study.objective:
-        raise DesignError(f"--pareto {metric}: that is the objective; give a second metric")
+        raise ParetoArgumentError("metric", metric, "that is the objective; give a second metric")
     t0 = time.perf_counter()
     # A metric the study already constrains is already an output of its program.
     known = metric in (c.metric for c in study.constraints)
     problem = DesignProblem(study, extra_metrics=() if known else (metric,))
     if not problem.structure.tracking and metric in TRACKING_ONLY:
-        raise DesignError(f"--pareto {metric}: needs a plan (PD tracking)")
+        raise ParetoArgumentError("metric", metric, "needs a plan (PD tracking)")
     u0 = starting_points(problem, 1, study.seed)[0]
     ev0 = problem.evaluate(u0, np.ones(len(problem.spec.uses)))
     compile_s = time.perf_counter() - t0

@@ -30,7 +30,7 @@ from .._config import BY_NAME, SOLVERS, Structure, build_model, load_run, resolv
 from .._outputs import outputs
 from .._program import Program
 from .._simulate import SolverConfig, solve
-from ._metrics import METRICS, TRACKING_ONLY, metric
+from ._metrics import METRICS, TRACKING_ONLY, exact_metrics, metric
 from ._study import DesignStudy
 
 
@@ -97,7 +97,8 @@ def _evaluate(spec: Spec, z, temps, lo, hi, values, rtol, atol):
 
     o, ok, steps = jax.vmap(one)(model, ts)
     smooth = jnp.stack([metric(o, m, temps[i]) for i, m in enumerate(spec.uses)])
-    exact = jnp.stack([metric(o, m) for m in spec.metrics])
+    every = exact_metrics(o)
+    exact = jnp.stack([every[m] for m in spec.metrics])
     return (smooth, exact), (ok, steps)
 
 

@@ -159,6 +159,39 @@ def _number(where: str, v) -> float:
     return float(v)
 
 
+def _bounds(where: str, bounds: Any, key) -> tuple[float, float, bool]:
+    """A design variable's ``[lo, hi]`` (or ``{min, max, scale}``) checked against its
+    key's allowed values: ``(lo, hi, log)``, ``log`` whether it is searched on a log
+    scale (``scale = "auto"``: where ``lo > 0`` and the range spans a decade)."""
+    log = None
+    if isinstance(bounds, dict):
+        unknown = set(bounds) - {"min", "max", "scale"}
+        if unknown:
+            raise DesignError(
+                f"{where}: unknown entries {sorted(unknown)} (allowed: min, max, scale)"
+            )
+        scale = bounds.get("scale", "auto")
+        if scale not in ("auto", "log", "linear"):
+            raise DesignError(f"{where}.scale must be 'log' or 'linear', got {scale!r}")
+        log = None if scale == "auto" else scale == "log"
+        bounds = [bounds.get("min"), bounds.get("max")]
+    if not isinstance(bounds, list) or len(bounds) != 2:
+        raise DesignError(f"{where}: bounds must be [lo, hi], got {bounds!r}")
+    lo, hi = (_number(f"{where} bound", b) for b in bounds)
+    if not lo < hi:
+        raise DesignError(f"{where}: bounds the wrong way round: [{lo:g}, {hi:g}] (need lo < hi)")
+    for b in (lo, hi):
+        if not key.bounds.contains(b):
+            raise DesignError(
+                f"{where}: bound {b:g} outside the key's allowed values ({key.bounds.describe()})"
+            )
+    if log and lo <= 0:
+        raise DesignError(f"{where}: scale = 'log' needs lo > 0, got {lo:g}")
+    if log is None:
+        log = lo > 0 and hi / lo >= 10
+    return lo, hi, log
+
+
 def _variables(table: Any, base: dict) -> tuple[tuple[Variable, ...], list[str]]:
     if not isinstance(table, dict) or not table:
         raise DesignError(
@@ -186,35 +219,7 @@ def _variables(table: Any, base: dict) -> tuple[tuple[Variable, ...], list[str]]
         if not key.applies(soil_model, mode):
             what = f"soil.model = {soil_model!r}" if key.soil_models else f"a {mode} run"
             raise DesignError(f"{where}: the configuration has no such key ({what})")
-        log = None
-        if isinstance(bounds, dict):
-            unknown = set(bounds) - {"min", "max", "scale"}
-            if unknown:
-                raise DesignError(
-                    f"{where}: unknown entries {sorted(unknown)} (allowed: min, max, scale)"
-                )
-            scale = bounds.get("scale", "auto")
-            if scale not in ("auto", "log", "linear"):
-                raise DesignError(f"{where}.scale must be 'log' or 'linear', got {scale!r}")
-            log = None if scale == "auto" else scale == "log"
-            bounds = [bounds.get("min"), bounds.get("max")]
-        if not isinstance(bounds, list) or len(bounds) != 2:
-            raise DesignError(f"{where}: bounds must be [lo, hi], got {bounds!r}")
-        lo, hi = (_number(f"{where} bound", b) for b in bounds)
-        if not lo < hi:
-            raise DesignError(
-                f"{where}: bounds the wrong way round: [{lo:g}, {hi:g}] (need lo < hi)"
-            )
-        for b in (lo, hi):
-            if not key.bounds.contains(b):
-                raise DesignError(
-                    f"{where}: bound {b:g} outside the key's allowed values "
-                    f"({key.bounds.describe()})"
-                )
-        if log and lo <= 0:
-            raise DesignError(f"{where}: scale = 'log' needs lo > 0, got {lo:g}")
-        if log is None:
-            log = lo > 0 and hi / lo >= 10
+        lo, hi, log = _bounds(where, bounds, key)
         values = np.atleast_1d(np.asarray(start_values.v[key.name][0], dtype=float))
         index = None if m.group(2) is None else int(m.group(2))
         is_list = key.is_list(soil_model)
@@ -398,4 +403,6 @@ def load_design(path: str | pathlib.Path) -> DesignStudy:
     try:
         return study_from_dict(raw, name=path.stem)
     except ConfigError as e:
-        raise DesignError(f"{path}: {e}") from None
+        # The run's own messages name it by the study's name; the file's path says more.
+        message = str(e).removeprefix(f"{path.stem}: ")
+        raise DesignError(f"{path}: {message}") from None

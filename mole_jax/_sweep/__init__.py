@@ -4,25 +4,14 @@ from ._dataset import (
     COLUMNS as COLUMNS,
     SUMMARY_CSV_COLUMNS as SUMMARY_CSV_COLUMNS,
     SUMMARY_UNITS as SUMMARY_UNITS,
-    chunk_metrics as chunk_metrics,
     coordinate as coordinate,
     flat_members as flat_members,
-    member_metrics as member_metrics,
     member_values as member_values,
     write_netcdf as write_netcdf,
     write_summary_csv as write_summary_csv,
 )
 from ._spec import SweepError as SweepError, SweepSpec as SweepSpec, load_sweep as load_sweep
-from ._store import (
-    STORE_NAME as STORE_NAME,
-    StoreCheck as StoreCheck,
-    StoreError as StoreError,
-    SweepStore as SweepStore,
-    dataset_bytes as dataset_bytes,
-    open_store as open_store,
-    run_chunk_task as run_chunk_task,
-    verify_store as verify_store,
-)
+from ._store import SweepStore as SweepStore, open_store as open_store
 from ._sweep import (
     DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE,
     DEFAULT_NUM_SAVE as DEFAULT_NUM_SAVE,
@@ -30,3 +19,9 @@ from ._sweep import (
     prepare as prepare,
     sweep as sweep,
 )
+from ._template import (
+    STORE_NAME as STORE_NAME,
+    StoreError as StoreError,
+    dataset_bytes as dataset_bytes,
+)
+from ._verify import StoreCheck as StoreCheck, verify_store as verify_store

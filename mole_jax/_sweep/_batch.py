@@ -46,9 +46,8 @@ class Columns(Mapping):
     own buffers: each column is a list of row blocks, one per device's shard (views of
     the device memory on CPU, no copy), cut to the chunk's members. ``columns[name]``
     joins a column's blocks (a copy, made once); `blocks` gives them as they are, which
-    is what the store writes and the per-member metrics read. Fetching 10,000 members'
-    31 columns of 201 states into joined arrays cost 0.4-0.8 s of a sweep's host time on
-    the 2-core machine, all of it competing with the solve for the cores."""
+    is what the store writes and the per-member metrics read. Joining every column of a
+    large sweep costs host time that competes with the solve for the cores."""
 
     def __init__(self, blocks: dict[str, list[np.ndarray]]):
         self._blocks = blocks
@@ -255,8 +254,14 @@ class ChunkRunner:
         static parts (values included), the solver and the loop."""
         s = self.sweep.members.solver
         static = eqx.partition(self.sweep.members.model, eqx.is_array)[1]
-        return ["mole_jax._sweep._batch.chunk", repr(jax.tree.flatten(static)), repr(s.solver),
-                repr(s.adjoint), str(s.max_steps), self.loop]  # fmt: skip
+        return [
+            "mole_jax._sweep._batch.chunk",
+            repr(jax.tree.flatten(static)),
+            repr(s.solver),
+            repr(s.adjoint),
+            str(s.max_steps),
+            self.loop,
+        ]
 
     @property
     def compiled(self) -> bool:
@@ -297,21 +302,24 @@ class ChunkRunner:
             ):
                 example = self._batch(self._padded(sw.chunks()[0]))
                 leaves, treedef = jax.tree.flatten(example)
-                specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
-                         for x in leaves]  # fmt: skip
+                specs = [
+                    jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding) for x in leaves
+                ]
 
                 def flat(*dyn):  # flat arguments: an export keeps no equinox modules
                     return self._fn(jax.tree.unflatten(treedef, dyn))
 
                 # The compiled (or traced) chunk program of an earlier process where it
-                # kept it (`_program.compile_cached`: tracing is ~3 s of a warm sweep's
-                # start, lowering an export 0.45 s).
+                # kept it (`_program.compile_cached`: tracing dominates a warm sweep's
+                # start, and lowering an export is the next largest part).
                 compiled, self.source = compile_cached(
-                    jax.jit(flat), specs, "sweep-chunk", [*self._description(), str(treedef)],
+                    jax.jit(flat),
+                    specs,
+                    "sweep-chunk",
+                    [*self._description(), str(treedef)],
                     sw.devices,
-                )  # fmt: skip
+                )
                 self.loaded = self.source != "traced"
-                self._treedef = treedef
                 _COMPILED[self.key] = (compiled, _memory(compiled))
         else:
             with progress.phase("reusing the compiled batched solver"):

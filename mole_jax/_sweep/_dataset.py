@@ -3,13 +3,13 @@
 import json
 import math
 import pathlib
-import warnings
 
+import diffrax
 import numpy as np
 
 from .._config import BY_NAME
 from .._outputs import EXTRA_COLUMNS, TRAJECTORY_COLUMNS, UNITS
-from .._run import metrics
+from .._run import batch_metrics
 
 #: Per-member summary variables (no progress axis) and their units.
 SUMMARY_UNITS = {
@@ -76,47 +76,6 @@ def key_attrs(name: str) -> dict:
     return {"units": key.unit, "long_name": key.meaning}
 
 
-def member_metrics(o: dict[str, np.ndarray]) -> dict[str, float]:
-    """`mole_jax._run.metrics` of one member, NaN where undefined."""
-    with np.errstate(all="ignore"):
-        m = metrics(o)
-    return {k: (np.nan if v is None else v) for k, v in m.items()}
-
-
-def chunk_metrics(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """`member_metrics` of a block of members at once: each column ``(k, num_save)`` ->
-    each metric ``(k,)`` (NaN where undefined); equal, member by member, to
-    `member_metrics` (the same reductions, along the last axis)."""
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: open-loop members
-        err = columns["tracking_error"]
-        has_plan = np.any(np.isfinite(err), axis=-1)
-
-        def finite_max(a):
-            fin = np.isfinite(a)
-            m = np.max(np.where(fin, a, -np.inf), axis=-1)
-            return np.where(np.any(fin, axis=-1), m, np.nan)
-
-        theta = columns["theta"][:, -1]
-        return {
-            "final_x": columns["x"][:, -1].astype(float),
-            "final_y": columns["y"][:, -1].astype(float),
-            "final_theta": theta.astype(float),
-            "final_theta_deg": np.rad2deg(theta).astype(float),
-            "max_Rc_over_R": finite_max(columns["Rc_over_R"]),
-            "mean_Rc_over_R": np.where(has_plan, np.nanmean(columns["Rc_over_R"], axis=-1), np.nan),
-            "max_F_over_P": finite_max(np.abs(columns["F_over_P"])),
-            "max_FM_over_P": finite_max(np.abs(columns["FM_over_P"])),
-            "rms_error": np.where(has_plan, np.sqrt(np.mean(err**2, axis=-1)), np.nan),
-            "max_error": np.where(has_plan, np.max(err, axis=-1), np.nan),
-            "max_P": np.max(columns["P"], axis=-1),
-            "max_F": finite_max(np.abs(columns["F"])),
-            "max_M": finite_max(np.abs(columns["M"])),
-            "work": columns["work"][:, -1].astype(float),
-            "dissipation": columns["dissipation"][:, -1].astype(float),
-        }
-
-
 def status_messages(result: np.ndarray, finite: np.ndarray) -> np.ndarray:
     """Per member: ``"ok"``, or why the solve failed (object array of str)."""
     from .._simulate import result_message
@@ -130,16 +89,49 @@ def status_messages(result: np.ndarray, finite: np.ndarray) -> np.ndarray:
     )
 
 
+def with_time_reached(status: np.ndarray, result: np.ndarray, columns, duration) -> np.ndarray:
+    """``status`` with, for each failed member that was integrated, how far it got: the
+    time of its last finite saved state (``columns``' ``t``, ``x``, ``y``, ``theta``,
+    ``(members, num_save)``), of its ``duration`` (s). The solver stopped (or its state
+    blew up) between that saved time and the next."""
+    from .._simulate import is_input_error
+
+    failed = [i for i, s in enumerate(status) if s != "ok" and not is_input_error(int(result[i]))]
+    if not failed:
+        return status
+    out = status.copy()
+    t = np.asarray(columns["t"], dtype=float)
+    ok = np.ones(t.shape, bool)
+    for name in ("x", "y", "theta"):
+        ok &= np.isfinite(np.asarray(columns[name], dtype=float))
+    budget = diffrax.RESULTS[diffrax.RESULTS.max_steps_reached]  # the step budget spent
+    for i in failed:
+        last = int(np.flatnonzero(ok[i])[-1]) if ok[i].any() else None
+        if last is None:
+            where = "no finite saved state"
+        elif status[i] == budget and last + 1 < t.shape[1]:
+            where = (
+                f"t = {t[i, last]:.4g} s reached, {t[i, last + 1]:.4g} s not, of "
+                f"{float(duration[i]):.4g} s"
+            )
+        else:
+            where = (
+                f"last finite saved state at t = {t[i, last]:.4g} s of {float(duration[i]):.4g} s"
+            )
+        out[i] = f"{status[i]} ({where})"
+    return out
+
+
 def chunk_summaries(sw, index: np.ndarray, r) -> dict[str, np.ndarray]:
     """The per-member variables (`SUMMARY_UNITS`, ``status``, ``warnings``) of members
     ``index`` from their `ChunkResult` ``r``: each ``(len(index),)``."""
     cols = r.columns
     blocks = cols.num_blocks() if hasattr(cols, "num_blocks") else 1
     if blocks > 1:  # row by row reductions: block by block, without joining the columns
-        parts = [chunk_metrics(cols.block(b)) for b in range(blocks)]
+        parts = [batch_metrics(cols.block(b)) for b in range(blocks)]
         m = {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
     else:
-        m = chunk_metrics(cols)
+        m = batch_metrics(cols)
     out = {}
     for name in SUMMARY_UNITS:
         if name == "duration":
@@ -151,7 +143,9 @@ def chunk_summaries(sw, index: np.ndarray, r) -> dict[str, np.ndarray]:
         else:
             v = np.asarray(m[_SUMMARY_SOURCE.get(name, name)], dtype=float)
         out[name] = v
-    out["status"] = status_messages(r.result, r.finite)
+    out["status"] = with_time_reached(
+        status_messages(r.result, r.finite), r.result, cols, out["duration"]
+    )
     failed = out["status"] != "ok"
     if failed.any():
         for name in SUMMARY_UNITS:
@@ -211,7 +205,7 @@ def member_layout(sw) -> tuple[list[str], tuple[int, ...], dict]:
 
 def sweep_attrs(sw) -> dict:
     """The dataset attributes known before the sweep runs."""
-    from .. import __version__
+    from .._version import __version__
 
     spec = sw.spec
     return {
@@ -281,17 +275,7 @@ def summary_rows(keys, values, per, start: int = 0) -> tuple[list[str], list[tup
     key -> the block's values) and ``per`` (per-member variable -> the block's values)."""
     header = [*keys, *SUMMARY_CSV_COLUMNS, "member"]
     k = len(per["status"])
-    # A store written before failed members' results were NaN (`KEPT_WHEN_FAILED`) gets
-    # the same blank cells.
-    failed = np.asarray(per["status"]) != "ok"
-
-    def column(c):
-        v = per[_CSV_SOURCE.get(c, c)]
-        if failed.any() and _CSV_SOURCE.get(c, c) in SUMMARY_UNITS and c not in KEPT_WHEN_FAILED:
-            v = np.where(failed, np.nan, np.asarray(v, dtype=float))
-        return v
-
-    cols = [values[key] for key in keys] + [column(c) for c in SUMMARY_CSV_COLUMNS]
+    cols = [values[key] for key in keys] + [per[_CSV_SOURCE.get(c, c)] for c in SUMMARY_CSV_COLUMNS]
     # Python scalars column by column (``tolist``), not element by element.
     cols = [np.asarray(col).tolist() for col in cols] + [range(start, start + k)]
     return header, list(zip(*cols, strict=True))
@@ -331,9 +315,11 @@ def write_summary_rows(path, keys, values, per, block: int = 4096) -> None:
         for a in range(0, max(size, 1), block):
             b = min(a + block, size)
             header, rows = summary_rows(
-                keys, {k: v[a:b] for k, v in values.items()}, {k: v[a:b] for k, v in per.items()},
+                keys,
+                {k: v[a:b] for k, v in values.items()},
+                {k: v[a:b] for k, v in per.items()},
                 start=a,
-            )  # fmt: skip
+            )
             if a == 0:
                 w.writerow(header)
             w.writerows([csv_cell(v) for v in row] for row in rows)

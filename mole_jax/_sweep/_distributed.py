@@ -33,6 +33,7 @@ here, inside `run_on_dask`, so a sweep in one process never imports it.
 """
 
 import contextlib
+import dataclasses
 import hashlib
 import ipaddress
 import json
@@ -47,9 +48,13 @@ from collections.abc import Iterator
 import numpy as np
 
 from .._devices import ENV_VAR as CPU_DEVICES_ENV_VAR, usable_cores
-from .._progress import AbstractProgressMeter
+from .._progress import AbstractProgressMeter, QuietProgressMeter
 from .._simulate import SimulationError
+from ._batch import ChunkRunner
+from ._prepare import prepare
 from ._spec import SweepError
+from ._store import open_store
+from ._template import spec_from_json, spec_to_json
 
 #: Tries of a chunk task that raises: the first, then this many retries.
 RETRIES = 2
@@ -63,7 +68,7 @@ def _import_distributed():
         import distributed
     except ImportError:
         raise SweepError(
-            "sweep: --workers and --scheduler run on Dask, which is not installed; "
+            "sweep: workers and a scheduler run on Dask, which is not installed; "
             "install it with: pip install 'mole_jax[distributed]'"
         ) from None
     return distributed
@@ -88,27 +93,8 @@ def _failure(sweep, chunks, failed: list[tuple[int, BaseException]]) -> Simulati
     what += f"; and {more} more" if more > 0 else ""
     return SimulationError(
         f"sweep on Dask: {what} failed after {RETRIES + 1} tries; chunk {first_i}: {cause}. "
-        "The other chunks are in the store: rerun with --resume to run only the failed ones"
+        "The other chunks are in the store: resume the sweep to run only the failed ones"
     )
-
-
-def tls_files(ca_file=None, cert=None, key=None) -> dict:
-    """A client's TLS credentials from files: the CA that signed the scheduler's and
-    workers' certificates, and this client's certificate and key (the key may be in the
-    certificate file), as `distributed.security.Security` arguments. Raises `SweepError`
-    for a file that is not there, before any work."""
-    given = {"tls_ca_file": ca_file, "tls_client_cert": cert, "tls_client_key": key}
-    names = {"tls_ca_file": "--tls-ca-file", "tls_client_cert": "--tls-cert",
-             "tls_client_key": "--tls-key"}  # fmt: skip
-    for k, path in given.items():
-        if path is not None and not pathlib.Path(path).is_file():
-            raise SweepError(f"sweep: {names[k]} {path}: no such file")
-    if ca_file is None or cert is None:
-        raise SweepError(
-            "sweep: a tls:// scheduler needs the CA certificate (--tls-ca-file) and this "
-            "client's certificate (--tls-cert, and --tls-key unless the key is in it)"
-        )
-    return {k: str(v) for k, v in given.items() if v is not None}
 
 
 def exposure(address: str) -> str | None:
@@ -131,10 +117,9 @@ def exposure(address: str) -> str | None:
     if loopback:
         return None
     return (
-        f"--scheduler {address} is plain TCP on a network address: anyone who can reach "
-        "that port can run code as you on the scheduler's workers, and read the sweep's "
-        "data on the way; use a tls:// scheduler with certificates (--tls-ca-file, "
-        "--tls-cert, --tls-key; docs/sweeps.md)"
+        f"{address} is plain TCP on a network address: anyone who can reach that port can "
+        "run code as you on the scheduler's workers, and read the sweep's data on the way; "
+        "use a tls:// scheduler with certificates (docs/sweeps.md)"
     )
 
 
@@ -144,12 +129,12 @@ def _security(distributed, security, local: bool):
         return security
     if security is True:
         if not local:
-            raise SweepError("sweep: temporary certificates (--tls) are for --workers only")
+            raise SweepError("sweep: temporary certificates (security=True) are for workers only")
         try:
             return distributed.security.Security.temporary()
         except ImportError:
             raise SweepError(
-                "sweep: --tls makes temporary certificates with the cryptography package, "
+                "sweep: temporary certificates are made with the cryptography package, "
                 "which is not installed: pip install 'mole_jax[distributed]'"
             ) from None
     if isinstance(security, dict):
@@ -207,24 +192,34 @@ def _local_cluster(distributed, workers: int, chunk_size: int, security=None) ->
                 os.environ[k] = v
 
 
+class UnreachableScheduler(SweepError):
+    """No Dask scheduler answered at ``scheduler`` (``why``: the connection's error); the
+    message says what to check (the command line says it in its options' terms)."""
+
+    def __init__(self, scheduler: str, why: str):
+        self.scheduler, self.why = scheduler, why
+        self.tls = scheduler.lower().startswith("tls://")
+        hint = (
+            "check the certificates (the security argument, or Dask's distributed.comm.tls "
+            "configuration): they must be signed by the CA the scheduler trusts"
+            if self.tls
+            else "start one with 'dask scheduler' and give its address, e.g. tls://HOST:8786 "
+            "(or tcp:// on a trusted network)"
+        )
+        super().__init__(self.prefix() + hint)
+
+    def prefix(self) -> str:
+        return f"sweep: could not connect to the Dask scheduler at {self.scheduler} ({self.why}); "
+
+
 def _connect(distributed, scheduler: str, security=None):
     try:
         # Not the default client: a Client that fails to connect is never closed, and as
         # the default it would leave Dask's configuration pointing at it.
         return distributed.Client(scheduler, timeout="30s", security=security, set_as_default=False)
     except (OSError, TimeoutError, ValueError, TypeError) as e:
-        hint = (
-            "check the certificates (--tls-ca-file, --tls-cert, --tls-key, or Dask's "
-            "distributed.comm.tls configuration): they must be signed by the CA the "
-            "scheduler trusts"
-            if scheduler.lower().startswith("tls://")
-            else "start one with 'dask scheduler' and give its address, e.g. --scheduler "
-            "tls://HOST:8786 (or tcp:// on a trusted network)"
-        )
         why = " ".join(str(e).split()) or type(e).__name__
-        raise SweepError(
-            f"sweep: could not connect to the Dask scheduler at {scheduler} ({why}); {hint}"
-        ) from None
+        raise UnreachableScheduler(scheduler, why) from None
 
 
 def run_on_dask(
@@ -262,11 +257,9 @@ def run_on_dask(
     if (workers is None) == (scheduler is None):
         raise ValueError("run_on_dask: give exactly one of workers and scheduler")
     if workers is not None and (isinstance(workers, bool) or workers < 1):
-        raise SweepError(f"sweep: --workers must be a positive integer, got {workers!r}")
+        raise SweepError(f"sweep: workers must be a positive integer, got {workers!r}")
     distributed = _import_distributed()
     security = _security(distributed, security, local=workers is not None)
-    from ._store import run_chunk_task, spec_to_json
-
     chunks = sweep.chunks()
     done = store.done_chunks()
     todo = [i for i in range(len(chunks)) if i not in done]
@@ -274,8 +267,11 @@ def run_on_dask(
         progress.message(f"all {len(chunks)} chunks are already in the store")
         return {"run_s": 0.0, "chunks": 0, "workers": 0, "task_s": 0.0}
     text = spec_to_json(sweep.spec)
-    options = {"num_save": sweep.num_save, "chunk_size": sweep.chunk_size,
-               "fsync": getattr(store, "fsync", True)}  # fmt: skip
+    options = {
+        "num_save": sweep.num_save,
+        "chunk_size": sweep.chunk_size,
+        "fsync": getattr(store, "fsync", True),
+    }
     store_path = str(pathlib.Path(store.path).resolve())
     # The key names the sweep and its store, so two sweeps (or one sweep into two stores)
     # on one scheduler never share a task.
@@ -309,28 +305,80 @@ def run_on_dask(
             ): i
             for i in todo
         }
-        total = sum(len(chunks[i]) for i in todo)
-        members = 0
-        task_s = 0.0
-        failed: list[tuple[int, BaseException]] = []
         progress.init(f"sweep of {sweep.size} members on {where}", total=len(todo), unit="chunks")
-        completed = distributed.as_completed(list(futures), loop=client.loop)
-        for k, future in enumerate(completed, start=1):
-            i = futures.pop(future)
-            try:
-                task_s += float(future.result().get("seconds", 0.0))
-                members += len(chunks[i])
-            except Exception as e:  # noqa: BLE001  (any task error is reported per chunk)
-                failed.append((i, e))
-            # Released at once, so that the scheduler holds no result a lost worker would
-            # make it compute again (a task run again finds its chunk in the store, and
-            # returns without computing it).
-            future.release()
-            elapsed = time.perf_counter() - start
-            info = f"{members}/{total} members, {elapsed / max(members, 1) * 1e3:.1f} ms/member"
-            progress.step(k, info + (f", {len(failed)} chunk(s) failed" if failed else ""))
+        task_s, failed = _gather(distributed, client, futures, chunks, start, progress)
         progress.close()
         run_s = time.perf_counter() - start
     if failed:
         raise _failure(sweep, chunks, sorted(failed, key=lambda f: f[0]))
     return {"run_s": run_s, "chunks": len(todo), "workers": n_workers, "task_s": task_s}
+
+
+def _gather(distributed, client, futures: dict, chunks, start: float, progress):
+    """Wait for the chunk tasks ``futures`` (future -> chunk) as they complete, stepping
+    ``progress``; returns the time spent inside them (s) and the chunks that failed, each
+    with its error."""
+    total = sum(len(chunks[i]) for i in futures.values())
+    members = 0
+    task_s = 0.0
+    failed: list[tuple[int, BaseException]] = []
+    completed = distributed.as_completed(list(futures), loop=client.loop)
+    for k, future in enumerate(completed, start=1):
+        i = futures.pop(future)
+        try:
+            task_s += float(future.result().get("seconds", 0.0))
+            members += len(chunks[i])
+        except Exception as e:  # noqa: BLE001  (any task error is reported per chunk)
+            failed.append((i, e))
+        # Released at once, so that the scheduler holds no result a lost worker would
+        # make it compute again (a task run again finds its chunk in the store, and
+        # returns without computing it).
+        future.release()
+        elapsed = time.perf_counter() - start
+        info = f"{members}/{total} members, {elapsed / max(members, 1) * 1e3:.1f} ms/member"
+        progress.step(k, info + (f", {len(failed)} chunk(s) failed" if failed else ""))
+    return task_s, failed
+
+
+#: ChunkRunners of this worker process, by sweep: compiled once per process.
+_RUNNERS: dict = {}
+
+
+def run_chunk_task(spec_json: str, options: dict, chunk_index: int, store_path: str) -> dict:
+    """Run chunk ``chunk_index`` of the sweep ``spec_json`` (`spec_to_json`) and write it
+    into the store at ``store_path``: the task a Dask worker runs. ``options`` go to
+    `prepare` (``num_save``, ``chunk_size``: the store's), but ``fsync``, the store's
+    (`open_store`). Returns ``num_steps`` (the chunk's member steps), ``members`` and
+    ``seconds``."""
+    start = time.perf_counter()
+    key = (spec_json, json.dumps(options, sort_keys=True), str(store_path))
+    options = dict(options)
+    fsync = bool(options.pop("fsync", True))
+    if key not in _RUNNERS:
+        import jax
+
+        spec = spec_from_json(spec_json)
+        # As many of this process's devices as divide the client's chunk size (`prepare`
+        # rounds it up to a multiple of the devices), and the client's spec (``options``
+        # only fill in its defaults): so the chunks and the store's hash are the client's.
+        devices = jax.devices()
+        if options.get("chunk_size"):
+            c = options["chunk_size"]
+            devices = devices[: max(d for d in range(1, len(devices) + 1) if c % d == 0)]
+        sw = dataclasses.replace(prepare(spec, devices=devices, **options), spec=spec)
+        runner = ChunkRunner(sw)
+        runner.compile(QuietProgressMeter())
+        store = open_store(store_path, sw, resume=True, summaries_only=None, fsync=fsync)
+        _RUNNERS[key] = (sw, runner, store)
+    sw, runner, store = _RUNNERS[key]
+    index = sw.chunks()[chunk_index]
+    if chunk_index in store.done_chunks():  # a retried task whose first try finished
+        return {"num_steps": 0, "members": 0, "seconds": time.perf_counter() - start}
+    r = runner(index)
+    store.write_chunk(chunk_index, index, r)
+    store.flush()  # the client takes a finished task for a chunk flagged done
+    return {
+        "num_steps": int(np.sum(r.num_steps)),
+        "members": len(index),
+        "seconds": time.perf_counter() - start,
+    }

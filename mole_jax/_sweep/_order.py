@@ -28,9 +28,7 @@ Lockstep efficiency (member steps over what the per-device loops ran), computed 
 members' steps: 0.946 in the grid's own order, whose neighbours share a radius (the
 sweep's own ``lockstep_efficiency`` reads the same); 0.903 sorted by the estimate above
 (Spearman 0.63 against the steps), 0.887 in a random order, 0.972 sorted by the true
-steps. (Before runs that end with their plan stopped creeping up to their end,
-`mole_jax.solve`, some radii took up to 393 steps against their neighbours' 220: 0.91 in
-the grid's order, 0.60 by the estimate.) A grid's neighbours are alike, so its own order
+steps. A grid's neighbours are alike, so its own order
 is the better default; ``"cost"`` stays for member lists with no such order.
 """
 

@@ -9,7 +9,12 @@ import pathlib
 from typing import Any
 
 from .._config import BY_NAME, ConfigError, read_toml, sweepable_keys
+from .._config._keys import MAX_SAVED_TIMES
 from .._errors import closest
+
+#: Default chunk size (members per compiled batch), rounded up to a multiple of the devices.
+#: 256: the best throughput of the chunk sizes compared in benchmarks/RESULTS.md.
+DEFAULT_CHUNK_SIZE = 256
 
 
 class SweepError(ConfigError):
@@ -31,6 +36,8 @@ class SweepSpec:
       number of members), rounded up to a multiple of the device count.
     - `summaries_only`: keep per-member variables only, no trajectories (for very large
       sweeps).
+    - `source`: the sweep file it was read from, which errors name (None: given in
+      Python).
     """
 
     base: dict
@@ -39,6 +46,7 @@ class SweepSpec:
     num_save: int | None = None
     chunk_size: int | None = None
     summaries_only: bool = False
+    source: str | None = dataclasses.field(default=None, compare=False)
 
     @property
     def size(self) -> int:
@@ -140,7 +148,7 @@ def load_sweep(path: str | pathlib.Path) -> SweepSpec:
         if not isinstance(v, bool):
             raise SweepError(f"{path}: sweep.summaries_only must be true or false, got {v!r}")
         options["summaries_only"] = v
-    spec = SweepSpec(base=raw, axes=_flatten(sweep_t), mode=mode, **options)
+    spec = SweepSpec(base=raw, axes=_flatten(sweep_t), mode=mode, source=str(path), **options)
     try:
         check_spec(spec)
     except SweepError as e:
@@ -204,3 +212,23 @@ def check_spec(spec: SweepSpec) -> None:
         if len(set(lengths.values())) > 1:
             detail = ", ".join(f"{k} has {n}" for k, n in lengths.items())
             raise SweepError(f"sweep: mode 'zip' needs lists of equal length; {detail}")
+    _check_sizes(spec)
+
+
+def _check_sizes(spec: SweepSpec) -> None:
+    """Options that pass as integers but would not fit in memory: saved states past one
+    run's budget, and chunks of padding far beyond the members."""
+
+    n = spec.num_save
+    if isinstance(n, int) and not isinstance(n, bool) and n > MAX_SAVED_TIMES:
+        raise SweepError(
+            f"sweep: num_save must be at most {MAX_SAVED_TIMES:.0e} (saved states per member, "
+            f"as for one run), got {n!r}"
+        )
+    chunk, limit = spec.chunk_size, max(spec.size, DEFAULT_CHUNK_SIZE)
+    if isinstance(chunk, int) and not isinstance(chunk, bool) and chunk > limit:
+        raise SweepError(
+            f"sweep: chunk_size = {chunk} is more than the sweep's members ({spec.size}) and "
+            f"the default chunk ({DEFAULT_CHUNK_SIZE}): the rest of each chunk would be "
+            f"padding, solved and dropped; give at most {limit}"
+        )

@@ -24,10 +24,8 @@ narrow peak (``F_over_P`` spikes where the plan changes segment) is caught only 
 """
 
 import concurrent.futures
-import copy
 import dataclasses
 import importlib
-import math
 import pathlib
 import resource
 import sys
@@ -35,87 +33,31 @@ import threading
 import time
 from collections.abc import Sequence
 
-import jax
 import numpy as np
 
-from .._config import (
-    ConfigError,
-    MemberError,
-    Members,
-    RunConfig,
-    load_members,
-    load_run,
-    read_toml,
-    with_values,
-)
-from .._dynamics import N_STATE
-from .._program import prefetch_keys
 from .._progress import AbstractProgressMeter, QuietProgressMeter, TextProgressMeter
+from . import _prepare
 from ._batch import ChunkRunner
 from ._dataset import COLUMNS, chunk_summaries, dataset
-from ._order import ORDERS, run_order
-from ._spec import SweepError, SweepSpec, check_spec
-
-#: Default number of saved states per member when the base gives no ``solver.save_interval``
-#: (a Table 2 run at t1/10 would save 25,000 states per member).
-DEFAULT_NUM_SAVE = 201
-#: Default chunk size (members per compiled batch), rounded up to a multiple of the devices.
-#: 256: the best throughput measured on 2 cores with one or two XLA devices (RESULTS.md).
-DEFAULT_CHUNK_SIZE = 256
+from ._prepare import (
+    DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE,
+    DEFAULT_NUM_SAVE as DEFAULT_NUM_SAVE,
+    PreparedSweep,
+)
+from ._spec import SweepError, SweepSpec
+from ._store import open_store
 
 
 @dataclasses.dataclass
-class Sweep:
+class Sweep(PreparedSweep):
     """A validated sweep, ready to run: the batched members and the batch layout.
 
-    Build with `prepare`; `run` gives the `xarray.Dataset`. ``bytes_per_member`` is the
-    memory of one member's saved arrays (states and output columns, float64); a chunk
-    holds ``chunk_size`` members' worth while it runs, and the results hold all members'.
+    Build with `prepare`; `run` gives the `xarray.Dataset`. The members and their layout
+    (``members``, ``chunks()``, ``ts()``, ``member()``, ``num_chunks``) are those of
+    `mole_jax._sweep._prepare.PreparedSweep`. ``bytes_per_member`` is the memory of one
+    member's saved arrays (states and output columns, float64); a chunk holds
+    ``chunk_size`` members' worth while it runs, and the results hold all members'.
     """
-
-    spec: SweepSpec
-    members: Members
-    num_save: int
-    chunk_size: int
-    devices: list
-    resolved_base: dict
-    #: Member indices in the order they run (`run_order`: by expected cost); None: as given.
-    order: np.ndarray | None = None
-    #: Seconds `prepare` took (validating the members and building their batched model).
-    prepare_s: float | None = None
-
-    @property
-    def size(self) -> int:
-        return self.members.size
-
-    @property
-    def num_chunks(self) -> int:
-        return math.ceil(self.size / self.chunk_size)
-
-    @property
-    def bytes_per_member(self) -> int:
-        """Saved arrays per member: ``num_save * (N_STATE + len(COLUMNS) + 1) * 8`` bytes."""
-        return self.num_save * (N_STATE + len(COLUMNS) + 1) * 8
-
-    def chunks(self) -> list[np.ndarray]:
-        """The members of each chunk, in the order they run (indices into the members).
-
-        Consecutive runs of `order`: members of similar expected cost share a chunk, so
-        a chunk's indices need not be contiguous nor increasing.
-        """
-        n, c = self.size, self.chunk_size
-        order = np.arange(n) if self.order is None else self.order
-        return [order[a : a + c] for a in range(0, n, c)]
-
-    def ts(self, index) -> np.ndarray:
-        """Save times of members ``index``: ``linspace(0, T_i, num_save)``, s."""
-        return np.linspace(0.0, self.members.duration[index], self.num_save, axis=-1)
-
-    def member(self, i: int) -> RunConfig:
-        """Member ``i`` loaded on its own as a `RunConfig` (for inspection; the batch
-        itself is built without loading members one by one)."""
-        i = range(self.size)[i]
-        return load_run(with_values(self.spec.base, self.spec.member_values(i)), name=f"member {i}")
 
     def run(
         self,
@@ -141,8 +83,8 @@ class Sweep:
         ``store``; ``security``: their TLS credentials (`run_on_dask`). ``fsync``: sync
         each chunk's files to disk before flagging it done (`open_store`).
         """
-        # The dataset at the end needs xarray (and pandas), about 0.8 s to import: in a
-        # thread while the sweep runs, which leaves Python's lock free for most of it.
+        # The dataset at the end needs xarray (and pandas), slow to import: in a thread
+        # while the sweep runs, which leaves Python's lock free for most of it.
         threading.Thread(target=_preload_xarray, daemon=True).start()
         if store is None:
             if resume or workers is not None or scheduler is not None:
@@ -188,18 +130,19 @@ class Sweep:
 
         progress = progress or QuietProgressMeter()
         if not lock:
-            return self._run_to_store(store, progress, resume, summaries_only, workers,
-                                      scheduler, fsync, security)  # fmt: skip
+            return self._run_to_store(
+                store, progress, resume, summaries_only, workers, scheduler, fsync, security
+            )
         with hold(store, "mole_jax sweep", f"the sweep store {store}") as held:
             if held.took_over:
                 progress.message(held.took_over)
-            return self._run_to_store(store, progress, resume, summaries_only, workers,
-                                      scheduler, fsync, security)  # fmt: skip
+            return self._run_to_store(
+                store, progress, resume, summaries_only, workers, scheduler, fsync, security
+            )
 
-    def _run_to_store(self, store, progress, resume, summaries_only, workers, scheduler,
-                      fsync, security):  # fmt: skip
-        from ._store import open_store
-
+    def _run_to_store(
+        self, store, progress, resume, summaries_only, workers, scheduler, fsync, security
+    ):
         distributed = workers is not None or scheduler is not None
         if distributed or resume:
             opened = dict(resume=resume, summaries_only=summaries_only, fsync=fsync)
@@ -212,15 +155,19 @@ class Sweep:
             sink.close({**timing, **checked}, memory)
             return sink
         # A new store's template is written in a thread while the chunk program loads (or
-        # compiles) and the first chunk runs: 0.5 s and more for the 10,000-member
-        # benchmark, mostly waiting on files; only the first chunk's write waits for it.
+        # compiles) and the first chunk runs (it mostly waits on files); only the first
+        # chunk's write waits for it.
         start = time.perf_counter()
         runner = ChunkRunner(self)
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
             making = pool.submit(
-                open_store, store, self, resume=False, summaries_only=summaries_only,
+                open_store,
+                store,
+                self,
+                resume=False,
+                summaries_only=summaries_only,
                 fsync=fsync,
-            )  # fmt: skip
+            )
             t_compile = runner.compile(progress)
             timing, memory = _run(self, progress, _Pending(making), runner, t_compile, start)
             sink = making.result()
@@ -236,17 +183,11 @@ def _repair(store, progress) -> dict:
     check = store.repair()
     for i, why in sorted(check.corrupt.items()):
         n = len(check.members([i]))
-        progress.message(f"--resume: chunk {i} ({n} members) is corrupt, redoing it: {why}")
-    if not check.checksums and check.verified:
-        progress.message(
-            f"--resume: {store.path} has no checksums (written by an older mole_jax): its "
-            f"{len(check.verified)} chunk(s) done were checked for readability only"
-        )
+        progress.message(f"resuming: chunk {i} ({n} members) is corrupt, redoing it: {why}")
     return {
         "verify_s": time.perf_counter() - start,
         "verified_chunks": len(check.verified),
         "redone_chunks": len(check.corrupt),
-        "checksums": check.checksums,
     }
 
 
@@ -264,30 +205,6 @@ class _Pending:
         self._making.result().write_chunk(chunk_index, index, result)
 
 
-def _spec_of(base, axes, mode, num_save, chunk_size) -> SweepSpec:
-    if isinstance(base, SweepSpec):
-        return dataclasses.replace(
-            base,
-            num_save=num_save if num_save is not None else base.num_save,
-            chunk_size=chunk_size if chunk_size is not None else base.chunk_size,
-        )
-    if base is None:
-        raw = {}
-    elif isinstance(base, dict):
-        raw = copy.deepcopy(base)
-    else:
-        raw = read_toml(base)
-
-    def plain(v):
-        v = list(v) if isinstance(v, tuple | np.ndarray) else v
-        if not isinstance(v, list):
-            return v
-        return [x.item() if isinstance(x, np.generic) else x for x in v]
-
-    axes = {k: plain(v) for k, v in (axes or {}).items()}
-    return SweepSpec(base=raw, axes=axes, mode=mode, num_save=num_save, chunk_size=chunk_size)
-
-
 def prepare(
     base: dict | str | pathlib.Path | SweepSpec | None,
     axes: dict[str, Sequence] | None = None,
@@ -297,7 +214,7 @@ def prepare(
     chunk_size: int | None = None,
     devices: Sequence | None = None,
     order: str = "given",
-) -> Sweep:
+) -> "Sweep":
     """Validate a sweep and build its batched members (no integration yet).
 
     ``base`` may be a `SweepSpec` (then the other arguments override its options), a run
@@ -308,58 +225,16 @@ def prepare(
     ``"cost"`` (members sorted into chunks by `expected_cost`; see `mole_jax._sweep._order`
     for why it is not the default).
     """
-    start = time.perf_counter()
-    if order not in ORDERS:
-        raise SweepError(f"sweep: order must be one of {ORDERS}, got {order!r}")
-    spec = _spec_of(base, axes, mode, num_save, chunk_size)
-    check_spec(spec)
-    # Loading the chunk program initialises JAX's LAPACK kernels, which imports
-    # scipy.linalg (jax.export does so for any exported program on CPU): 0.13 s alone,
-    # 0.3 s where it competes with the store's template. In a thread from here, it is
-    # done while the members are validated.
-    if "scipy.linalg.cython_lapack" not in sys.modules:
-        threading.Thread(target=_preload_lapack, daemon=True).start()
-    # So is the key of the compiled chunk program (mostly reading files: 0.2 s).
-    prefetch_keys()
-    try:
-        members = load_members(spec.base, spec.columns(), name="sweep")
-    except MemberError as e:
-        if e.member is None:
-            raise SweepError(f"sweep: {e}") from None
-        raise SweepError(f"sweep member {e.member} ({spec.label(e.member)}): {e}") from None
-    except ConfigError as e:
-        raise SweepError(f"sweep: {e}") from None
-    num_save = spec.num_save
-    if num_save is None:
-        if members.save_interval is not None:
-            longest = float(np.max(members.duration))
-            num_save = max(int(np.ceil(longest / members.save_interval - 1e-9)), 1) + 1
-        else:
-            num_save = DEFAULT_NUM_SAVE
-    if isinstance(num_save, bool) or not isinstance(num_save, int) or num_save < 2:
-        raise SweepError(f"sweep: num_save must be an integer >= 2, got {num_save!r}")
-    devices = list(devices) if devices is not None else jax.devices()
-    ndev = len(devices)
-    chunk = spec.chunk_size
-    if chunk is None:
-        chunk = min(DEFAULT_CHUNK_SIZE, members.size)
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        raise SweepError(f"sweep: chunk_size must be a positive integer, got {chunk!r}")
-    chunk = ndev * math.ceil(chunk / ndev)
-    try:
-        resolved_base = load_run(spec.base, name="base").resolved
-    except ConfigError:  # the base may be incomplete without the swept keys
-        resolved_base = members.resolved
-    return Sweep(
-        spec=spec,
-        members=members,
+    prepared = _prepare.prepare(
+        base,
+        axes,
+        mode=mode,
         num_save=num_save,
-        chunk_size=chunk,
+        chunk_size=chunk_size,
         devices=devices,
-        resolved_base=resolved_base,
-        order=run_order(members, order),
-        prepare_s=time.perf_counter() - start,
+        order=order,
     )
+    return Sweep(**{f.name: getattr(prepared, f.name) for f in dataclasses.fields(prepared)})
 
 
 def sweep(
@@ -485,22 +360,17 @@ class _InMemory:
         )
 
 
-def _preload_lapack() -> None:
-    """Import what JAX's CPU LAPACK kernels load on first use (see `prepare`)."""
-    importlib.import_module("scipy.linalg.cython_lapack")
-
-
 def preload_zarr() -> None:
-    """Import zarr in a daemon thread, for a store about to be written: the import is
-    0.5 s, which the store's template would otherwise wait for (the command line starts
-    this before it reads the sweep file)."""
+    """Import zarr in a daemon thread, for a store about to be written: the store's
+    template would otherwise wait for the import (the command line starts this before it
+    reads the sweep file)."""
     if "zarr" not in sys.modules:
         threading.Thread(target=importlib.import_module, args=("zarr",), daemon=True).start()
 
 
 def _preload_xarray() -> None:
     """Import xarray, and let it look up the array libraries its first `xarray.Variable`
-    checks for: where dask is installed, that imports ``dask.array`` (0.4 s)."""
+    checks for: where dask is installed, that imports ``dask.array``."""
     xr = importlib.import_module("xarray")
     xr.Variable(("member",), np.zeros(1))
 
@@ -587,7 +457,7 @@ def _run(sw: Sweep, progress, sink, runner=None, t_compile=None, start=None):
 def _run_on_dask(sw: Sweep, progress, store, workers, scheduler, security=None):
     """Run the chunks ``store`` has not recorded as done as Dask tasks; the run's timing
     and memory figures."""
-    from ._distributed import run_on_dask
+    from ._distributed import run_on_dask  # Dask's client: only for a run on Dask
 
     start = time.perf_counter()
     resumed = len(store.done_chunks())
@@ -600,6 +470,10 @@ def _run_on_dask(sw: Sweep, progress, store, workers, scheduler, security=None):
         "num_chunks": sw.num_chunks,
         "chunk_saved_bytes": sw.bytes_per_member * sw.chunk_size,
     }
-    timing = {"prepare_s": sw.prepare_s, **stats, "resumed_chunks": resumed,
-              "total_s": time.perf_counter() - start}  # fmt: skip
+    timing = {
+        "prepare_s": sw.prepare_s,
+        **stats,
+        "resumed_chunks": resumed,
+        "total_s": time.perf_counter() - start,
+    }
     return timing, memory

@@ -51,6 +51,9 @@ written, an analysis failed; 5 sweep written, some members failed; 130 interrupt
 """
 
 _EPILOG = "Run 'mole-jax COMMAND --help' for a command's options and files."
+#: Whether `main` runs as the console script (`entry`): then a command's wall time counts
+#: from the process's start (`_output.start_clock`).
+_ENTRY = {"console": False}
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
@@ -67,7 +70,7 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``mole-jax`` parser with every subcommand of `COMMANDS`."""
-    from .. import __version__
+    from .._version import __version__
 
     parser = argparse.ArgumentParser(
         prog="mole-jax",
@@ -82,10 +85,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parser.parse_args(argv)``, but an option the command does not know is reported by
+    that command's parser (its usage, ``mole-jax simulate: error: ...``), not the top
+    level's: argparse leaves the subcommand's unknown arguments to the top level."""
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        subparsers.choices[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run ``mole-jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    """Run ``mole-jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
+
+    The process is set up first (`mole_jax.setup`: the compilation cache, equinox's error
+    mode, one CPU device per core), which importing mole_jax does not do."""
+    from ._output import start_clock
+
+    start_clock(process=_ENTRY["console"])
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse(parser, argv)
+    from .._cache import setup
+
+    setup()
     from .._errors import ConfigError
     from .._simulate import SimulationError
     from ._output import release_outputs
@@ -111,17 +134,21 @@ def entry() -> None:
     """The ``mole-jax`` console script (and ``python -m mole_jax``): `main`, then exit.
 
     Once `main` has returned, its files are written and closed and its threads joined; the
-    interpreter's teardown after JAX, XLA, xarray and matplotlib have loaded would still
-    take 0.4-0.9 s (destroying modules and objects), which a user waits for at every
-    command. So the process exits at once, after flushing its output, unless a thread
-    that was not marked disposable (a daemon) is still running: then it exits normally,
-    waiting for that thread. `main` itself returns, for callers in Python.
+    interpreter's teardown after JAX, XLA, xarray and matplotlib have been imported would
+    still take a large fraction of a second (destroying modules and objects), which a user
+    waits for at every command. So the process exits at once, after flushing its output,
+    unless a thread that was not marked disposable (a daemon) is still running: then it
+    exits normally, waiting for that thread. `main` itself returns, for callers in Python.
     """
+    _ENTRY["console"] = True
     status = main()
     sys.stdout.flush()
     sys.stderr.flush()
-    if any(t.is_alive() and not t.daemon for t in threading.enumerate()
-           if t is not threading.main_thread()):  # fmt: skip
+    if any(
+        t.is_alive() and not t.daemon
+        for t in threading.enumerate()
+        if t is not threading.main_thread()
+    ):
         sys.exit(status)
     os._exit(status)
 

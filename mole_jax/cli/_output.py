@@ -13,11 +13,13 @@ it). A command gets all of this by calling `resolve_output` before its work.
 import argparse
 import contextlib
 import dataclasses
+import os
 import pathlib
 import sys
+import time
 from collections.abc import Iterator
 
-from .._io import atomic_dir, check_out_dir, default_out_dir
+from .._io import OutputError, atomic_dir, check_out_dir, default_out_dir, unwritable
 from .._lock import LockedError, OutputLock, hold
 from .._progress import AbstractProgressMeter, progress_meter
 
@@ -25,6 +27,42 @@ from .._progress import AbstractProgressMeter, progress_meter
 _HELD: list[OutputLock] = []
 #: Default folders (``./mole-out/<command>-<time>``) tried while other runs hold them.
 _DEFAULT_TRIES = 20
+#: The command's clock (`start_clock`): its start (``time.perf_counter``) and the seconds
+#: the process had run before it.
+_CLOCK = {"start": None, "before": 0.0}
+
+
+def _process_age() -> float:
+    """Seconds since this process started (Linux: ``/proc``), else 0."""
+    try:
+        with open("/proc/self/stat") as f:
+            stat = f.read()
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        # Field 22, the start in clock ticks since boot; fields counted after the name,
+        # which may contain spaces and parentheses.
+        ticks = int(stat[stat.rindex(")") + 2 :].split()[19])
+        return max(uptime - ticks / os.sysconf("SC_CLK_TCK"), 0.0)
+    except (OSError, ValueError, IndexError, AttributeError):
+        return 0.0
+
+
+def start_clock(*, process: bool = False) -> None:
+    """Start the command's clock (`mole_jax.cli.main`); ``process``: count from the
+    process's start (the console script: the interpreter's start-up and imports are part
+    of what the user waits for)."""
+    _CLOCK["start"] = time.perf_counter()
+    _CLOCK["before"] = _process_age() if process else 0.0
+
+
+def command_seconds() -> float:
+    """Seconds the command has run (`start_clock`), s: what a summary reports as the
+    command's wall time, writing included."""
+    start = _CLOCK["start"]
+    if start is None:  # a command run without `main`: count from now on
+        start_clock()
+        start = _CLOCK["start"]
+    return _CLOCK["before"] + time.perf_counter() - start
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,7 +99,32 @@ class Output:
         with contextlib.ExitStack() as stack:
             if announce:
                 stack.enter_context(self.meter.phase(f"writing {self.path}"))
-            yield stack.enter_context(atomic_dir(self.path))
+            try:
+                yield stack.enter_context(atomic_dir(self.path))
+            except OutputError as e:
+                if e.folder is None:  # the command's own, not its folder's
+                    raise
+                raise _as_option(e) from None
+            except OSError as e:
+                # A file system that refuses the files (read-only, full, not permitted):
+                # one line naming the folder and the reason, exit 2, as `resolve_output`.
+                why = unwritable(e)
+                if why is None:
+                    raise
+                raise OutputError(
+                    f"--out {self.path}: could not write its files ({why}); none of those "
+                    "staged were moved into it"
+                ) from None
+
+
+def _as_option(e: OutputError) -> OutputError:
+    """``e`` (a folder that cannot be used) in the command line's terms: the folder as the
+    ``--out`` it came from, and ``--force`` where that would allow it."""
+    force = (
+        "; pass --force to write into it (only the files this command writes are replaced, "
+        "the others are kept), or name a new folder"
+    )
+    return OutputError(f"--out {e}" + (force if e.forcible else ""))
 
 
 def resolve_output(args: argparse.Namespace, command: str, what: str | None = None) -> Output:
@@ -72,7 +135,10 @@ def resolve_output(args: argparse.Namespace, command: str, what: str | None = No
     (default ``--out DIR``). Taking over a lock file a killed run left is said on stderr."""
     for _ in range(_DEFAULT_TRIES):
         path = args.out if args.out is not None else default_out_dir(command)
-        path = check_out_dir(path, force=args.force)
+        try:
+            path = check_out_dir(path, force=args.force)
+        except OutputError as e:
+            raise _as_option(e) from None
         try:
             lock = hold(path, f"mole-jax {command}", what or f"--out {path}")
             break
@@ -80,6 +146,11 @@ def resolve_output(args: argparse.Namespace, command: str, what: str | None = No
             # A default folder named in the same second by another run: take the next.
             if args.out is not None:
                 raise
+        except OSError as e:  # its lock file could not be made beside it
+            why = unwritable(e)
+            if why is None:
+                raise
+            raise OutputError(f"--out {path}: cannot write into {path.parent} ({why})") from None
     else:
         raise LockedError(f"no free folder under ./mole-out/ for {command}: give --out DIR")
     _HELD.append(lock)

@@ -72,6 +72,10 @@ before and after, residuals with outliers circled), profiles.png and loss_histor
 with --posterior also posterior.nc (ArviZ InferenceData: NUTS draws, R-hat, ESS,
 divergences) and posterior_corner.png, and the posterior's summary in fit.json.
 
+The fit and its statistics are written (fit.json, the figures, fit.html) before the
+profile likelihoods run, then again with them: a run stopped during the profiles keeps
+the fit (fit.json's profiles_pending names the profiles it lacks).
+
 Once the fit exists it is always written. An analysis of it that fails (statistics,
 outliers, multi-start bookkeeping, a profile, the sensor report, the plots, the
 posterior, the report) is left out: fit.json's analysis_errors names it with the reason,
@@ -105,9 +109,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from .. import __version__
-    from .._calibrate import calibrate, load_study, plot_fit
-    from .._calibrate._report import report_document, write_report
+    from .._calibrate import calibrate, load_study
     from .._errors import ConfigError
 
     started = time.perf_counter()
@@ -119,59 +121,129 @@ def run(args) -> int:
         require_packages()  # before any work
     timed = _TimedMeter(output.meter)
     meter = False if args.quiet else timed
+    # The figures of the fit, once written before the profiles (they stay in --out).
+    drawn: list[str] = []
+
+    def fit_first(result) -> None:
+        # The fit and its statistics, written before the profiles: a run stopped during
+        # them keeps these files, and the final write replaces them. fit.json alone
+        # first (the figures take seconds), then with the figures and fit.html.
+        _write(args, output, timed, drawn, result, figures=False)
+        errors, files, _ = _write(args, output, timed, drawn, result)
+        if "plots" not in errors:
+            drawn.extend(files)
+        timed.message(
+            f"the fit is written to {output.path}/ (fit.json, fit.html); the profiles of "
+            f"{', '.join(result.profiles_pending)} follow, then those files are rewritten "
+            "with them"
+        )
+
     try:  # calibrate validates everything (data files, keys, bounds) before compiling
-        result = calibrate(study.references, progress=meter, **study.options)
+        result = calibrate(study.references, progress=meter, on_fit=fit_first, **study.options)
     except ConfigError as e:
-        raise type(e)(f"{args.study}: {e}") from None
+        raise ConfigError(f"{args.study}: {e}") from None
     # From here on the fit is written whatever fails: each step after it is isolated.
-    errors = dict(result.analysis_errors)
-    posterior = None
+    posterior, failed = None, {}
     if args.posterior:
-        posterior = _isolated(errors, "posterior", lambda: _posterior(study, result, meter))
+        posterior = _isolated(failed, "posterior", lambda: _posterior(study, result, meter))
+    errors, files, page = _write(args, output, timed, drawn, result, posterior, failed)
+    total = time.perf_counter() - started
+    timed.message(
+        f"{total:.1f} s in all: {timed.spent:.1f} s in the {timed.phases} phases above, "
+        f"{max(total - timed.spent, 0.0):.1f} s outside them (loading the study, preparing "
+        "the references, the summary)"
+    )
+    written = ["fit.json", *(["fit.html"] if page is not None else []), *files]
+    print(f"wrote {output.path}/ ({', '.join(written)})")
+    _print_result(result)
+    if posterior is not None:
+        _print_posterior(posterior)
+    for name, reason in errors.items():
+        print(
+            f"warning: {name} failed: {reason}; the rest is written (fit.json: "
+            f"analysis_errors; exit status {PARTIAL})",
+            file=sys.stderr,
+        )
+    return PARTIAL if errors else 0
+
+
+def _write(
+    args, output, timed, drawn, result, posterior=None, failed=None, figures=True
+) -> tuple[dict, list, str | None]:
+    """fit.json, the plots and fit.html of ``result`` into --out (each file replaced in
+    one step), with the analyses ``failed`` before; returns the analysis errors, the files
+    and the page. ``figures=False``: fit.json alone. ``drawn``: the fit's figures written
+    before the profiles (only ``profiles.png`` is drawn again)."""
+    from .._calibrate import plot_fit
+    from .._calibrate._report import report_document, write_report
+    from .._version import __version__
+
+    errors = {**result.analysis_errors, **(failed or {})}
     with output.stage(announce=False) as stage:
         doc = result.to_json()
         doc["study"] = str(args.study)
         doc["mole_jax_version"] = __version__
-        with timed.phase("plots"):
-            files = _isolated(errors, "plots", lambda: plot_fit(result, stage))
+        if not figures:
+            doc["analysis_errors"] = errors
+            (stage / "fit.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+            return errors, [], None
+        with timed.phase("plots" if not drawn else "profiles.png"):
+            files = _isolated(
+                errors, "plots", lambda: drawn + plot_fit(result, stage, fit=not drawn)
+            )
         if files is None:  # those written before the failure
-            files = sorted(p.name for p in stage.glob("*.png"))
+            files = drawn + sorted(p.name for p in stage.glob("*.png"))
         if posterior is not None:
             with timed.phase("posterior.nc and posterior_corner.png"):
-                summary = _isolated(errors, "posterior",
-                                    lambda: _write_posterior(posterior, stage))  # fmt: skip
-                if summary is not None:
-                    doc["posterior"] = summary
-                    files.append("posterior.nc")
-                corner = _isolated(errors, "posterior plot", lambda: posterior.corner_plot(
-                    stage / "posterior_corner.png", covariance=_covariance(result)))  # fmt: skip
-                if corner is not None:
-                    files.append("posterior_corner.png")
+                files += _write_posterior_files(posterior, result, stage, doc, errors)
         with timed.phase(f"report and fit.json, into {output.path}"):
             doc["analysis_errors"] = errors
             pngs = [f for f in files if f.endswith(".png")]
-            page = _isolated(errors, "report",
-                             lambda: write_report(report_document(doc, result), pngs))  # fmt: skip
+            page = _isolated(
+                errors, "report", lambda: write_report(report_document(doc, result), pngs)
+            )
             doc["analysis_errors"] = errors  # with the report's, if it failed
             (stage / "fit.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
             if page is not None:
                 (stage / "fit.html").write_text(page)
-    total = time.perf_counter() - started
-    timed.message(f"{total:.1f} s in all: {timed.spent:.1f} s in the {timed.phases} phases "
-                  f"above, {max(total - timed.spent, 0.0):.1f} s outside them (loading the "
-                  "study, preparing the references, the summary)")  # fmt: skip
+    return errors, files, page
 
-    written = ["fit.json", *(["fit.html"] if page is not None else []), *files]
-    print(f"wrote {output.path}/ ({', '.join(written)})")
+
+def _write_posterior_files(posterior, result, stage, doc, errors) -> list[str]:
+    """posterior.nc (its summary into ``doc``) and the corner plot, each isolated."""
+    files = []
+    summary = _isolated(errors, "posterior", lambda: _write_posterior(posterior, stage))
+    if summary is not None:
+        doc["posterior"] = summary
+        files.append("posterior.nc")
+    corner = _isolated(
+        errors,
+        "posterior plot",
+        lambda: posterior.corner_plot(
+            stage / "posterior_corner.png", covariance=_covariance(result)
+        ),
+    )
+    if corner is not None:
+        files.append("posterior_corner.png")
+    return files
+
+
+def _print_result(result) -> None:
+    """The fitted values, the loss, sensor terms, multi-start, profiles and warnings."""
+    from .._calibrate import CHI2_95
+
     width = max(len(n) for n in result.names)
     for name, value, err in zip(result.names, result.values, result.errors, strict=True):
         rel = f" ({err / abs(value):.2%})" if value else ""
         e = "undetermined" if err is None else f"+- {err:.3g}{rel}"
         print(f"  {name:<{width}} = {value:.6g} {e}")
     status = "converged" if result.converged else "NOT converged"
+    # The fit's loss L is the weighted mean square of the scaled residuals; the profiles
+    # (on the meter above) report the noise model's chi2, a sum on another scale.
     print(
-        f"  loss {result.loss_initial:.4g} -> {result.loss_final:.4g} in {result.steps} steps "
-        f"({status}: {result.stop_reason}); {result.wall_time_s:.1f} s wall"
+        f"  loss L {result.loss_initial:.4g} -> {result.loss_final:.4g} (weighted mean square "
+        f"of scaled residuals) in {result.steps} steps ({status}: {result.stop_reason}); "
+        f"{result.wall_time_s:.1f} s wall"
     )
     for ref, items in result.sensor.items():
         for what, item in [("offset", items.get("offset")), *items.get("bias", {}).items()]:
@@ -182,28 +254,29 @@ def run(args) -> int:
             print(f"  {ref}: {label} = {item['value']:.6g} {e} {item['unit']}")
     if result.multistart:
         ms = result.multistart
-        print(f"  {ms['starts']} starts: {ms['reached_best']} reached the best optimum; "
-              f"{len(ms['optima'])} distinct optima; {ms['failed']} failed")  # fmt: skip
+        print(
+            f"  {ms['starts']} starts: {ms['reached_best']} reached the best optimum; "
+            f"{len(ms['optima'])} distinct optima; {ms['failed']} failed"
+        )
     for pr in result.profiles:
         lo, hi = ("open" if v is None else f"{v:.4g}" for v in pr["interval_95"])
-        print(f"  profile {pr['parameter']}: 95 % interval [{lo}, {hi}]")
+        print(
+            f"  profile {pr['parameter']}: 95 % interval [{lo}, {hi}] "
+            f"(chi2 - chi2_min <= {CHI2_95:.2f})"
+        )
     for w in result.warnings:
         print(f"  warning: {w}")
-    if posterior is not None:
-        s = posterior.summary()
-        wall = s["wall_time_s"]["total"]
-        print(f"  posterior: {s['divergences']} divergences, {wall:.1f} s")
-        for name, q in s["parameters"].items():
-            rhat = "n/a" if q["rhat"] is None else f"{q['rhat']:.3f}"
-            ess = "n/a" if q["ess_bulk"] is None else f"{q['ess_bulk']:.0f}"
-            print(f"    {name}: mean {q['mean']:.6g}, sd {q['sd']:.3g}, R-hat {rhat}, "
-                  f"bulk ESS {ess}")  # fmt: skip
-        for w in s["warnings"]:
-            print(f"  posterior warning: {w}")
-    for name, reason in errors.items():
-        print(f"warning: {name} failed: {reason}; the rest is written (fit.json: "
-              f"analysis_errors; exit status {PARTIAL})", file=sys.stderr)  # fmt: skip
-    return PARTIAL if errors else 0
+
+
+def _print_posterior(posterior) -> None:
+    s = posterior.summary()
+    print(f"  posterior: {s['divergences']} divergences, {s['wall_time_s']['total']:.1f} s")
+    for name, q in s["parameters"].items():
+        rhat = "n/a" if q["rhat"] is None else f"{q['rhat']:.3f}"
+        ess = "n/a" if q["ess_bulk"] is None else f"{q['ess_bulk']:.0f}"
+        print(f"    {name}: mean {q['mean']:.6g}, sd {q['sd']:.3g}, R-hat {rhat}, bulk ESS {ess}")
+    for w in s["warnings"]:
+        print(f"  posterior warning: {w}")
 
 
 class _TimedMeter(AbstractProgressMeter):
@@ -249,18 +322,20 @@ def _write_posterior(posterior, stage: pathlib.Path) -> dict:
     return summary
 
 
-_PROBLEM_OPTIONS = ("loss", "robust_scale", "transform", "bounds", "frozen", "checkpoints")
+#: The study options that shape the posterior's problem (its likelihood is Gaussian
+#: whatever the fit's loss, so ``robust`` is not among them).
+_PROBLEM_OPTIONS = ("transform", "bounds", "frozen", "checkpoints")
 
 
 def _posterior(study, result, meter):
-    """NUTS from the fitted values, on the fit's problem (same parameters, bounds,
-    transforms)."""
+    """NUTS (the study's `NUTS` options) from the fitted values, on the fit's problem
+    (same parameters, bounds, transforms)."""
     from .._calibrate import build_problem
     from .._calibrate._posterior import sample_posterior
 
     options = {k: v for k, v in study.options.items() if k in _PROBLEM_OPTIONS}
     problem = build_problem(study.references, study.options["parameters"], **options)
-    return sample_posterior(problem, result.values, **study.posterior, progress=meter)
+    return sample_posterior(problem, result.values, study.posterior, progress=meter)
 
 
 def _covariance(result):

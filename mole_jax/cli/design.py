@@ -118,9 +118,14 @@ def run(args) -> int:
 
 
 def _pareto(args, study, output) -> int:
-    from .._design._pareto import pareto, write_pareto
+    from .._design import DesignError
+    from .._design._pareto import ParetoArgumentError, pareto, write_pareto
 
-    result = pareto(study, args.pareto, args.points, progress=output.meter)
+    try:
+        result = pareto(study, args.pareto, args.points, progress=output.meter)
+    except ParetoArgumentError as e:  # in the command line's terms: the option given
+        flag = {"metric": "--pareto", "points": "--points"}[e.argument]
+        raise DesignError(f"{flag} {e.value}: {e.detail}") from None
     with output.stage() as stage:
         errors = write_pareto(result, stage)
     print(f"wrote {output.path}/ (pareto.csv, pareto.png)")

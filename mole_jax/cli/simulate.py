@@ -1,10 +1,11 @@
 """``mole-jax simulate [CONFIG.toml] [--out DIR] [--force] [--quiet]``: one run."""
 
 import argparse
+import json
 import pathlib
 import sys
 
-from ._output import add_output_arguments, resolve_output
+from ._output import add_output_arguments, command_seconds, resolve_output
 
 _HELP = """\
 Simulate one run. CONFIG.toml is a run configuration (docs/configuration.md): [robot],
@@ -15,9 +16,11 @@ depth 10 m, 2 mm/s; about 5,000 s simulated).
 
 Writes into --out: trajectory.csv (one row per saved time; SI units, listed in
 summary.json), summary.json (resolved configuration, solver statistics, headline
-figures and what each means, warnings) and trajectory.png (trajectory against plan, F/P
-and Rc/R along depth). Warnings about the plan (e.g. a total depth reached within the
-arc) are printed on stderr as "warning: ...".
+figures and what each means, warnings, and the wall times: solver.wall_time_s for the
+solve and its outputs, command_wall_time_s for the whole command from the process's
+start, writing the files included) and trajectory.png (trajectory against plan, F/P and
+Rc/R along depth). Warnings about the plan (e.g. a total depth reached within the arc)
+are printed on stderr as "warning: ...".
 """
 
 
@@ -54,6 +57,13 @@ def run(args) -> int:
         raise SimulationError(f"{args.config or 'default run'}: {e}") from None
     with output.stage() as stage:
         write_run(result, stage)
+        # The whole command, its files written (all but their move into --out): the
+        # solver's wall time leaves out start-up and writing, most of all the plot.
+        total = command_seconds()
+        summary = stage / "summary.json"
+        doc = json.loads(summary.read_text())
+        doc["command_wall_time_s"] = total
+        summary.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
 
     m = result.summary["metrics"]
     s = result.summary["solver"]
@@ -65,5 +75,8 @@ def run(args) -> int:
     if m["rms_error"] is not None:
         line += f"; tracking error RMS {m['rms_error']:.3g} m, max Rc/R {m['max_Rc_over_R']:.5g}"
     print(line)
-    print(f"  {s['num_steps']} solver steps ({s['method']}), {s['wall_time_s']:.2f} s wall")
+    print(
+        f"  {s['num_steps']} solver steps ({s['method']}), {s['wall_time_s']:.2f} s solving; "
+        f"{total:.2f} s wall in all (writing the files included)"
+    )
     return 0

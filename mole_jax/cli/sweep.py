@@ -60,8 +60,7 @@ ALL_FAILED = 3
 _SHOWN_WARNINGS = 3
 #: ``sweep.nc`` is written (and the dataset loaded for the plots) below this size, bytes.
 _NETCDF_AUTO_BYTES = 200 * 10**6
-#: Members are validated as arrays (about 0.06 s for 10,000 once warm): the phase shows
-#: from this many.
+#: Members are validated as arrays, quickly: the phase is shown from this many.
 _SHOW_VALIDATION = 200
 
 
@@ -80,7 +79,13 @@ def add_parser(sub) -> None:
         help="run configuration plus a [sweep] table (not with --verify)",
     )
     add_output_arguments(p)
-    # The zarr store: streamed, resumable, summaries only.
+    _add_store_arguments(p)
+    _add_dask_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _add_store_arguments(p) -> None:
+    """The options of the zarr store: streamed, resumable, summaries only, verified."""
     p.add_argument(
         "--resume",
         action="store_true",
@@ -118,7 +123,10 @@ def add_parser(sub) -> None:
         help="also write sweep.nc (default: when the dataset is under "
         f"{_NETCDF_AUTO_BYTES // 10**6} MB)",
     )
-    # Beyond one process: the chunks as Dask tasks (dask is imported only with these).
+
+
+def _add_dask_arguments(p) -> None:
+    """Beyond one process: the chunks as Dask tasks (dask is imported only with these)."""
     dask = p.add_mutually_exclusive_group()
     dask.add_argument(
         "--workers",
@@ -166,7 +174,6 @@ def add_parser(sub) -> None:
         help="with --workers N: the local cluster talks TLS, with temporary certificates "
         "made for this run (other users of this machine cannot join it)",
     )
-    p.set_defaults(func=run)
 
 
 def _positive_int(text: str) -> int:
@@ -180,18 +187,9 @@ def _positive_int(text: str) -> int:
 
 
 def run(args) -> int:
-    import json
-
     from .._io import OutputError
-    from .._plot import plot_sweep
     from .._progress import QuietProgressMeter
-    from .._sweep import (
-        STORE_NAME,
-        dataset_bytes,
-        load_sweep,
-        prepare,
-        write_netcdf,
-    )
+    from .._sweep import STORE_NAME, load_sweep, prepare
     from .._sweep._sweep import preload_zarr
 
     if args.verify is not None:
@@ -201,21 +199,7 @@ def run(args) -> int:
     options = _dask_options(args)  # bad TLS options: refused before any work
     preload_zarr()  # the store's library, while the sweep file is read and validated
 
-    if args.resume:
-        # The folder holds the store of the run being resumed: not empty, by design.
-        # Locked for the whole run: a second --resume of the same store is refused.
-        output = resolve_output(
-            argparse.Namespace(**{**vars(args), "force": True}),
-            "sweep",
-            what=f"--resume: the sweep store in {args.out}",
-        )
-        if not (output.path / STORE_NAME / "zarr.json").is_file():
-            raise OutputError(
-                f"--resume: {output.path} has no sweep store ({STORE_NAME}) to resume; run "
-                "without --resume to start the sweep"
-            )
-    else:
-        output = resolve_output(args, "sweep")
+    output = _output(args)
     meter = output.meter
     spec = load_sweep(args.sweep_file)
     # Resuming without asking either way: as the store was made.
@@ -234,21 +218,84 @@ def run(args) -> int:
         )
     store = output.path / STORE_NAME
     output.path.mkdir(parents=True, exist_ok=True)
-    result = sw.run_to_store(
-        store,
-        meter,
-        resume=args.resume,
-        summaries_only=summaries_only,
-        fsync=args.fsync,
-        lock=False,  # the output folder's lock covers its store
-        **options,
+    result = _run_to_store(args, sw, store, meter, summaries_only, options)
+    netcdf, written = _write_files(args, sw, result, output)
+    failed = _print_report(sw, result, output, written)
+    _print_warnings(result, "sweep.nc" if netcdf else STORE_NAME)
+    if failed:
+        return _report_failed(result, failed)
+    return 0
+
+
+def _run_to_store(args, sw, store, meter, summaries_only, options):
+    """`Sweep.run_to_store` from the options; its errors about the store being resumed
+    or the scheduler in the options' terms."""
+    from .._sweep import SweepError
+    from .._sweep._distributed import UnreachableScheduler
+    from .._sweep._store import StoreError
+
+    try:
+        return sw.run_to_store(
+            store,
+            meter,
+            resume=args.resume,
+            summaries_only=summaries_only,
+            fsync=args.fsync,
+            lock=False,  # the output folder's lock covers its store
+            **options,
+        )
+    except UnreachableScheduler as e:
+        hint = (
+            "check the certificates (--tls-ca-file, --tls-cert, --tls-key, or Dask's "
+            "distributed.comm.tls configuration): they must be signed by the CA the "
+            "scheduler trusts"
+            if e.tls
+            else "start one with 'dask scheduler' and give its address, e.g. --scheduler "
+            "tls://HOST:8786 (or tcp:// on a trusted network)"
+        )
+        raise SweepError(e.prefix() + hint) from None
+    except StoreError as e:
+        if not args.resume:
+            raise
+        again = "; run without --resume (with --force) to start again" if e.restart else ""
+        raise StoreError(f"--resume: {e}{again}") from None
+
+
+def _output(args):
+    """The output folder, checked and locked (`resolve_output`); resuming, the folder of
+    the store being resumed (not empty, by design: locked for the whole run, so a second
+    --resume of the same store is refused)."""
+    from .._io import OutputError
+    from .._sweep import STORE_NAME
+
+    if not args.resume:
+        return resolve_output(args, "sweep")
+    output = resolve_output(
+        argparse.Namespace(**{**vars(args), "force": True}),
+        "sweep",
+        what=f"--resume: the sweep store in {args.out}",
     )
+    if not (output.path / STORE_NAME / "zarr.json").is_file():
+        raise OutputError(
+            f"--resume: {output.path} has no sweep store ({STORE_NAME}) to resume; run "
+            "without --resume to start the sweep"
+        )
+    return output
+
+
+def _write_files(args, sw, result, output) -> tuple[bool, list[str]]:
+    """``summary.csv``, and where the dataset is small or asked for, ``sweep.nc`` and the
+    plots, staged into the output folder. Returns whether ``sweep.nc`` was written, and
+    the names written."""
+    from .._sweep import STORE_NAME, dataset_bytes, write_netcdf
+    from .._sweep._plots import plot_sweep
+
     summaries_only = result.summaries_only
     small = dataset_bytes(sw, summaries_only) < _NETCDF_AUTO_BYTES
     netcdf = small if args.netcdf is None else args.netcdf
     written = [STORE_NAME]
     with output.stage() as stage:
-        # The dataset (and xarray, 0.8-1.2 s to import) only where a file needs it:
+        # The dataset (and xarray, slow to import) only where a file needs it:
         # summary.csv is written from the store's per-member variables.
         if small or netcdf:
             ds = result.dataset()
@@ -261,6 +308,14 @@ def run(args) -> int:
         written.append("summary.csv")
         if not summaries_only and small:
             written.extend(plot_sweep(ds, stage))
+
+    return netcdf, written
+
+
+def _print_report(sw, result, output, written: list[str]) -> int:
+    """What was written, and the run's members, failures, times and memory, on stdout;
+    returns the number of failed members."""
+    import json
 
     attrs = result.attrs
     failed = int(attrs["num_failed"])
@@ -288,10 +343,7 @@ def run(args) -> int:
             else ""
         )
     )
-    _print_warnings(result, "sweep.nc" if netcdf else STORE_NAME)
-    if failed:
-        return _report_failed(result, failed)
-    return 0
+    return failed
 
 
 def _report_failed(result, failed: int) -> int:
@@ -322,7 +374,7 @@ def _dask_options(args) -> dict:
     options; `SweepError` for TLS options that do not fit, and the warning for a plain
     scheduler off loopback on stderr."""
     from .._sweep import SweepError
-    from .._sweep._distributed import exposure, tls_files
+    from .._sweep._distributed import exposure
 
     files = [args.tls_ca_file, args.tls_cert, args.tls_key]
     options = {}
@@ -349,13 +401,38 @@ def _dask_options(args) -> dict:
                     f"sweep: --tls-ca-file, --tls-cert and --tls-key need a tls:// scheduler "
                     f"address, not {args.scheduler}"
                 )
-            options["security"] = tls_files(*files)
+            options["security"] = _tls_files(*files)
         warning = exposure(args.scheduler)
         if warning:
-            print(f"warning: {warning}", file=sys.stderr)
+            print(f"warning: --scheduler {warning}", file=sys.stderr)
     elif args.tls or any(f is not None for f in files):
         raise SweepError("sweep: the TLS options are for --workers (--tls) or --scheduler")
     return options
+
+
+def _tls_files(ca_file=None, cert=None, key=None) -> dict:
+    """A client's TLS credentials from files: the CA that signed the scheduler's and
+    workers' certificates, and this client's certificate and key (the key may be in the
+    certificate file), from --tls-ca-file, --tls-cert and --tls-key, as
+    `distributed.security.Security` arguments. Raises `SweepError` for a file that is not
+    there, before any work."""
+    from .._sweep import SweepError
+
+    given = {"tls_ca_file": ca_file, "tls_client_cert": cert, "tls_client_key": key}
+    names = {
+        "tls_ca_file": "--tls-ca-file",
+        "tls_client_cert": "--tls-cert",
+        "tls_client_key": "--tls-key",
+    }
+    for k, path in given.items():
+        if path is not None and not pathlib.Path(path).is_file():
+            raise SweepError(f"sweep: {names[k]} {path}: no such file")
+    if ca_file is None or cert is None:
+        raise SweepError(
+            "sweep: a tls:// scheduler needs the CA certificate (--tls-ca-file) and this "
+            "client's certificate (--tls-cert, and --tls-key unless the key is in it)"
+        )
+    return {k: str(v) for k, v in given.items() if v is not None}
 
 
 def verify(folder: pathlib.Path, quiet: bool = False) -> int:
@@ -371,14 +448,12 @@ def verify(folder: pathlib.Path, quiet: bool = False) -> int:
         raise StoreError(f"--verify: {folder} holds no sweep store ({STORE_NAME})")
     check = verify_store(path)
     members = int(np.count_nonzero(check.rows >= 0))
-    how = "CRC-32 checksums" if check.checksums else "no checksums (an older mole_jax)"
     print(
         f"{path}: {check.num_chunks} chunk(s) of {check.chunk_size} members, {members} "
-        f"members; {how}"
+        "members; CRC-32 checksums"
     )
-    done = "done and verified" if check.checksums else "done and readable (unverified)"
     print(
-        f"  {len(check.verified)} {done}, {len(check.missing)} missing, "
+        f"  {len(check.verified)} done and verified, {len(check.missing)} missing, "
         f"{len(check.corrupt)} corrupt"
     )
     if not quiet:

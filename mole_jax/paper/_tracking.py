@@ -38,7 +38,7 @@ ARC_END = KICK_OFF + RADIUS * math.sin(BUILD)  # planned depth where the arc end
 #: Layer blend for the total-memory reading of Fig. 20, m (docs/model.md sections 3.1,
 #: 4.2): with sharp layers the total reaction jumps with the stiffness and the run chatters
 #: until it exhausts its step budget; 1 to 5 cm let it through with the same max Rc/R to
-#: 5 digits (measured on the layered Fig. 20 run).
+#: 5 digits on the layered Fig. 20 run.
 TRANSITION_WIDTH = 0.05
 
 
