@@ -301,9 +301,18 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
       the structure of `mole_jax.Model`'s 11-component state (a 3x3 system per stage);
       pass `DenseLU()` to integrate any other ODE (its stage solves are refined once,
       see the module docstring).
+    - `stage_loop`: compute the stages in a loop whose body evaluates the vector field
+      once, instead of one after another in the program (the default). The programs have
+      about 40 % fewer operations, so they trace and compile faster, a gradient's most of
+      all; a run costs a little more, and a large vmapped batch more
+      (``benchmarks/RESULTS.md``, "Stages in a loop", gives both).
+      `mole_jax.calibrate` and `mole_jax.design` use it for their one-point programs,
+      whose time goes to compiling Jacobians; sweeps and batches of design points, which
+      run many members per program, do not. The results agree to rounding.
     """
 
     linear_solve: AbstractLinearSolve = SecondOrderBlocks()
+    stage_loop: bool = eqx.field(static=True, default=False)
 
     tableau: ClassVar[RosenbrockTableau]
     term_structure: ClassVar = diffrax.ODETerm
@@ -353,55 +362,86 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         dfdt = f_lin(jnp.ones((), y0.dtype), jnp.zeros_like(y0))
         c = 1 / (h * float(tab.gamma[0]))
         factors = self.linear_solve.factor(dfdy, c)
-        refine = self.linear_solve.refinement_steps()
-
-        us = []
-        fi = f0
-        for i in range(tab.stages):
-            if i > 0 and tab.new_f[i]:
-                yi = y0
-                for j in range(i):
-                    if tab.a[i, j] != 0:
-                        yi = yi + float(tab.a[i, j]) * us[j]
-                fi = f(t0 + float(tab.alpha[i]) * h, yi)
-            rhs = fi
-            for j in range(i):
-                if tab.c[i, j] != 0:
-                    rhs = rhs + (float(tab.c[i, j]) / h) * us[j]
-            if tab.gamma[i] != 0:
-                rhs = rhs + (h * float(tab.gamma[i])) * dfdt
-            u = self.linear_solve.solve(factors, rhs)
-            for _ in range(refine):
-                # W u = c u - J u with J u from f's linearisation, which keeps f's structure
-                # (the stored matrix would repeat the solve's row-by-row rounding).
-                u = u + self.linear_solve.solve(factors, rhs - (c * u - f_lin(zero_t, u)))
-            us.append(u)
-
-        y1 = y0
-        y_error = jnp.zeros_like(y0)
-        for i in range(tab.stages):
-            if tab.m[i] != 0:
-                y1 = y1 + float(tab.m[i]) * us[i]
-            if tab.e[i] != 0:
-                y_error = y_error + float(tab.e[i]) * us[i]
+        stages = _stages_loop if self.stage_loop else _stages_unrolled
+        us = stages(tab, self.linear_solve, factors, f, f_lin, f0, dfdt, t0, y0, h, c)
+        y1 = _combine(tab.m, us, y0)
+        y_error = _combine(tab.e, us)
         if tab.dense is None:
             f1 = f(t1, y1)
             dense_info = dict(y0=y0, y1=y1, k0=h * f0, k1=h * f1)
         else:
-            rows = []
-            for coeffs in tab.dense:
-                row = jnp.zeros_like(y0)
-                for i, coeff in enumerate(coeffs):
-                    if coeff != 0:
-                        row = row + float(coeff) * us[i]
-                rows.append(row)
-            dense_info = dict(y0=y0, y1=y1, q=jnp.stack(rows))
+            q = jnp.stack([_combine(coeffs, us) for coeffs in tab.dense])
+            dense_info = dict(y0=y0, y1=y1, q=q)
         y1 = jnp.where(empty, y0, y1)
         y_error = jnp.where(empty, 0.0, y_error)
         return y1, y_error, dense_info, None, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
+
+
+def _combine(coeffs, us, start=None):
+    """``start + sum_i coeffs[i] us[i]`` (``start`` 0 if None): over the nonzero
+    coefficients of a list of stages, added in turn, or as a product with the stacked
+    stages of `_stages_loop` (a ``(stages, n)`` array)."""
+    if not isinstance(us, list):
+        out = jnp.asarray(np.asarray(coeffs, float), us.dtype) @ us
+        return out if start is None else start + out
+    out = jnp.zeros_like(us[0]) if start is None else start
+    for coeff, u in zip(coeffs, us, strict=True):
+        if coeff != 0:
+            out = out + float(coeff) * u
+    return out
+
+
+def _solve_stage(linear_solve, factors, f_lin, rhs, c):
+    u = linear_solve.solve(factors, rhs)
+    zero_t = jnp.zeros((), rhs.dtype)
+    for _ in range(linear_solve.refinement_steps()):
+        # W u = c u - J u with J u from f's linearisation, which keeps f's structure (the
+        # stored matrix would repeat the solve's row-by-row rounding).
+        u = u + linear_solve.solve(factors, rhs - (c * u - f_lin(zero_t, u)))
+    return u
+
+
+def _stages_unrolled(tab, linear_solve, factors, f, f_lin, f0, dfdt, t0, y0, h, c):
+    """The stages, one after another in the program: a list of ``U_i``."""
+    us = []
+    fi = f0
+    for i in range(tab.stages):
+        if i > 0 and tab.new_f[i]:
+            yi = y0
+            for j in range(i):
+                if tab.a[i, j] != 0:
+                    yi = yi + float(tab.a[i, j]) * us[j]
+            fi = f(t0 + float(tab.alpha[i]) * h, yi)
+        rhs = fi
+        for j in range(i):
+            if tab.c[i, j] != 0:
+                rhs = rhs + (float(tab.c[i, j]) / h) * us[j]
+        if tab.gamma[i] != 0:
+            rhs = rhs + (h * float(tab.gamma[i])) * dfdt
+        us.append(_solve_stage(linear_solve, factors, f_lin, rhs, c))
+    return us
+
+
+def _stages_loop(tab, linear_solve, factors, f, f_lin, f0, dfdt, t0, y0, h, c):
+    """The same stages as a loop (``lax.scan``) whose body holds the vector field once:
+    a ``(stages, n)`` array. Stage ``i`` reads row ``i`` of the tableau's matrices; the
+    rows' zeros above the diagonal leave out the stages not yet computed."""
+    dtype = y0.dtype
+    a, cc = (jnp.asarray(np.asarray(m, float), dtype) for m in (tab.a, tab.c))
+    alpha, gamma = (jnp.asarray(np.asarray(v, float), dtype) for v in (tab.alpha, tab.gamma))
+
+    def stage(us, i):
+        # Stage 0 is f at (t0, y0), which the linearisation gave; a stage that reuses the
+        # previous one's f (``new_f``) has the same point, so f is evaluated again there.
+        fi = jax.lax.cond(i == 0, lambda: f0, lambda: f(t0 + alpha[i] * h, y0 + a[i] @ us))
+        rhs = fi + (cc[i] / h) @ us + (h * gamma[i]) * dfdt
+        return us.at[i].set(_solve_stage(linear_solve, factors, f_lin, rhs, c)), None
+
+    us, _ = jax.lax.scan(stage, jnp.zeros((tab.stages, y0.shape[0]), dtype), jnp.arange(tab.stages))
+    return us
 
 
 class Ros3(AbstractRosenbrock):

@@ -12,7 +12,7 @@ from ._adjoint import InterpolatedAdjoint, interpolated_solve
 from ._control import PDTracking
 from ._custom_types import Array, Times
 from ._dynamics import Model
-from ._rosenbrock import Rodas4P2
+from ._rosenbrock import AbstractRosenbrock, Rodas4P2
 
 #: Default step budget. Table 2 (5,000 s) takes about a thousand steps with the default
 #: solver; the budget leaves room for stiffer soils and tighter tolerances without
@@ -156,6 +156,17 @@ class SolverConfig:
                 "a few parameters) or mole_jax.InterpolatedAdjoint (the continuous adjoint, "
                 "solved backward on the forward solve's dense output)"
             )
+
+
+def with_stage_loop(config: SolverConfig) -> SolverConfig:
+    """``config`` with a Rosenbrock solver's stages in a loop (`AbstractRosenbrock`'s
+    ``stage_loop``): the smaller programs that calibration and design compile, whose
+    Jacobians and gradients cost more to compile than to evaluate. Other solvers are
+    returned as they are."""
+    if isinstance(config.solver, AbstractRosenbrock) and not config.solver.stage_loop:
+        looped = dataclasses.replace(config.solver, stage_loop=True)
+        return dataclasses.replace(config, solver=looped)
+    return config
 
 
 def _solve(

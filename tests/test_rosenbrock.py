@@ -2,12 +2,14 @@
 the structure of the model's Jacobian that the block solve relies on, and jumps."""
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import mole_jax as mj
+from mole_jax._simulate import with_stage_loop
 
 METHODS = {"ros3": (mj.Ros3, 3), "rodas4p": (mj.Rodas4P, 4), "rodas4p2": (mj.Rodas4P2, 4)}
 
@@ -227,3 +229,71 @@ def test_a_run_that_ends_ulps_past_its_plan_is_accurate():
         sol = mj.simulate(cfg.model, ts, mj.SolverConfig(rtol=1e-4, atol=1e-7))
         error = np.hypot(*(np.asarray(sol.ys[:, :2]) - np.asarray(tight.ys[:, :2])).T)
         assert np.max(error) < 1e-5, (ulps, np.max(error))
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_stage_loop_equals_unrolled(name):
+    """``stage_loop=True`` computes the same stages (Ros3 reuses a stage's f and has the
+    Hermite dense output; DenseLU refines each solve): the same solution and the same
+    gradient with respect to the initial state, to rounding, at fixed steps."""
+    cls, _ = METHODS[name]
+    y0 = jnp.array([1.0, 0.5])
+    saveat = diffrax.SaveAt(ts=jnp.linspace(0.0, 2.0, 7))
+
+    def run(solver, y):
+        return _fixed(solver, _nonautonomous, y, 2.0, 16, saveat).ys
+
+    def loss(solver, y):
+        return jnp.sum(run(solver, y) ** 2)
+
+    unrolled, looped = cls(mj.DenseLU()), cls(mj.DenseLU(), stage_loop=True)
+    np.testing.assert_allclose(run(looped, y0), run(unrolled, y0), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(
+        jax.grad(loss, argnums=1)(looped, y0), jax.grad(loss, argnums=1)(unrolled, y0),
+        rtol=1e-12,
+    )  # fmt: skip
+
+
+def _hlo_ops(fn, *args):
+    text = jax.jit(fn).lower(*args).as_text()
+    return sum(1 for line in text.splitlines() if " = " in line)
+
+
+@pytest.mark.slow
+def test_stage_loop_on_the_model():
+    """On the Table 2 model (the block solve) the looped stages give the same run and the
+    same forward-mode sensitivity, and the program holds the vector field once per step
+    instead of once per stage: it has about 40 % fewer operations (what makes it compile
+    faster; the times are in benchmarks/RESULTS.md, "Stages in a loop")."""
+    cfg = mj.load_run(None)
+    ts = jnp.linspace(0.0, 400.0, 9)
+
+    def run(cx, loop):
+        model = eqx.tree_at(lambda m: m.damping.cx, cfg.model, cx)
+        solver = mj.Rodas4P2(stage_loop=loop)
+        config = mj.SolverConfig(solver=solver, rtol=1e-6, atol=1e-9, adjoint=diffrax.ForwardMode())
+        return mj.solve(model, ts, config).ys
+
+    cx = jnp.asarray(cfg.model.damping.cx)
+    np.testing.assert_allclose(run(cx, True), run(cx, False), rtol=1e-10, atol=1e-12)
+    d_loop = jax.jacfwd(run)(cx, True)
+    d_unrolled = jax.jacfwd(run)(cx, False)
+    # A state the parameter does not move (lateral velocity on a vertical start: 1e-15,
+    # against 1e-19 at a tight tolerance, rounding noise) is held to the largest
+    # sensitivity's scale, every other entry to its own.
+    floor = 1e-10 * np.max(np.abs(d_unrolled))
+    np.testing.assert_allclose(d_loop, d_unrolled, rtol=1e-7, atol=floor)
+    assert _hlo_ops(lambda c: run(c, True), cx) < 0.7 * _hlo_ops(lambda c: run(c, False), cx)
+
+
+def test_with_stage_loop():
+    """Calibration's and design's solver settings: a Rosenbrock solver gets the loop,
+    everything else is kept; other solvers are returned as they are."""
+    config = mj.SolverConfig(rtol=1e-5, atol=1e-8, max_steps=99)
+    looped = with_stage_loop(config)
+    assert looped.solver.stage_loop and not config.solver.stage_loop
+    assert (looped.rtol, looped.atol, looped.max_steps) == (1e-5, 1e-8, 99)
+    assert type(looped.solver) is type(config.solver)
+    kvaerno = mj.SolverConfig(solver=diffrax.Kvaerno5())
+    assert with_stage_loop(kvaerno) is kvaerno
+    assert with_stage_loop(looped) is looped

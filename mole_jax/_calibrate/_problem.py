@@ -52,7 +52,7 @@ from jaxtyping import Array, Bool, Float
 from .._dynamics import Model
 from .._errors import ConfigError
 from .._program import Program
-from .._simulate import SolverConfig, solve
+from .._simulate import SolverConfig, solve, with_stage_loop
 from ._checks import check_integer
 from ._lm import Evaluation
 from ._loss import rho
@@ -440,6 +440,7 @@ def _objective(
     for i, (r, a, keep) in enumerate(zip(refs, *assignments(refs, free), strict=True)):
         # Tolerances travel as data (a new tolerance does not recompile).
         solver = dataclasses.replace(r.run.solver, adjoint=adjoint, rtol=0.0, atol=0.0)
+        solver = with_stage_loop(solver)
         offset = np.array([float(c.kind == "offset" and c.reference == i) for c in free])
         bias = np.zeros((6, len(free)))
         for j, c in enumerate(free):

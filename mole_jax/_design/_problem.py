@@ -29,7 +29,7 @@ import numpy as np
 from .._config import BY_NAME, SOLVERS, Structure, build_model, load_run, resolve_values
 from .._outputs import outputs
 from .._program import Program
-from .._simulate import SolverConfig, solve
+from .._simulate import SolverConfig, solve, with_stage_loop
 from ._metrics import METRICS, TRACKING_ONLY, exact_metrics, metric
 from ._study import DesignStudy
 
@@ -59,7 +59,7 @@ def _scale(v: dict, key: str, index, factor) -> None:
     v[key] = a.at[:, index].multiply(factor) if index is not None else a * factor
 
 
-def _evaluate(spec: Spec, z, temps, lo, hi, values, rtol, atol):
+def _evaluate(spec: Spec, z, temps, lo, hi, values, rtol, atol, stage_loop=True):
     n = len(spec.variables)
     u, s = z[:n], z[n:]
     v = {k: jnp.asarray(a) for k, a in values.items()}
@@ -90,6 +90,11 @@ def _evaluate(spec: Spec, z, temps, lo, hi, values, rtol, atol):
         max_steps=spec.structure.max_steps,
         adjoint=diffrax.ForwardMode(),
     )
+    if stage_loop:
+        # One point's program compiles in less time with the stages in a loop; a batch of
+        # points (lanes) runs faster with them unrolled (benchmarks/RESULTS.md, "Stages
+        # in a loop").
+        config = with_stage_loop(config)
 
     def one(model, ts):
         sol = solve(model, ts, dataclasses.replace(config, rtol=rtol, atol=atol))
@@ -102,9 +107,17 @@ def _evaluate(spec: Spec, z, temps, lo, hi, values, rtol, atol):
     return (smooth, exact), (ok, steps)
 
 
-def _program(spec: Spec, z, basis, temps, lo, hi, values, rtol, atol):
+def _program(spec: Spec, z, basis, temps, lo, hi, values, rtol, atol, stage_loop=True):
     f = functools.partial(
-        _evaluate, spec, temps=temps, lo=lo, hi=hi, values=values, rtol=rtol, atol=atol
+        _evaluate,
+        spec,
+        temps=temps,
+        lo=lo,
+        hi=hi,
+        values=values,
+        rtol=rtol,
+        atol=atol,
+        stage_loop=stage_loop,
     )
 
     def push(t):
@@ -120,7 +133,8 @@ _PROGRAM = Program(_program, "design")
 def _lanes_program(spec: Spec, z, basis, temps, lo, hi, values, rtol, atol):
     """`_program` for a batch of points (``z``: ``(lanes, n)``, ``temps``: ``(lanes,
     uses)``): the lanes of `lockstep` optimisations, one vmapped call."""
-    return jax.vmap(_program, in_axes=(None, 0, None, 0, None, None, None, None, None))(
+    unrolled = functools.partial(_program, stage_loop=False)
+    return jax.vmap(unrolled, in_axes=(None, 0, None, 0, None, None, None, None, None))(
         spec, z, basis, temps, lo, hi, values, rtol, atol
     )
 
