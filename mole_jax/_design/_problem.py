@@ -127,7 +127,9 @@ def _program(spec: Spec, z, basis, temps, lo, hi, values, rtol, atol, stage_loop
     return primal, tangents, aux
 
 
-_PROGRAM = Program(_program, "design")
+#: One design point's program. XLA's optimisation level 1 (as calibration's program)
+#: compiles it faster at the same run time (benchmarks/RESULTS.md, "Stages in a loop").
+_PROGRAM = Program(_program, "design", {"xla_backend_optimization_level": 1})
 
 
 def _lanes_program(spec: Spec, z, basis, temps, lo, hi, values, rtol, atol):
