@@ -206,6 +206,16 @@ def test_pareto_front_trades_the_objective_against_the_metric(tmp_path):
 
 
 @pytest.mark.slow
+def test_pareto_refuses_a_front_with_an_infeasible_end():
+    """No plan speed tracks within 1e-9 m: the study's optimum, the front's end, is
+    infeasible, and the front says so instead of spanning a grid of infeasible points."""
+    from mole_jax._design._pareto import pareto
+
+    with pytest.raises(DesignError, match=r"the front's end, the study's optimum, is infeasible"):
+        pareto(study_from_dict(_study(bound=1e-9)), "max_error", 4)
+
+
+@pytest.mark.slow
 def test_cli_writes_the_design_and_survives_a_failing_figure(tmp_path, monkeypatch):
     import mole_jax._design._files as files
 

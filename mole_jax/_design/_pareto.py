@@ -92,11 +92,13 @@ def pareto(study: DesignStudy, metric: str, points: int, *, progress=None) -> Pa
     step("Pareto front: the study's optimum")
     main = Scaled(problem, ev0)
     r = run_start(main, u0)
+    _feasible_end(study, r, "the study's optimum", metric)
     m_hi, _ = second(r.u, main)
     done(f"{study.objective} {r.objective:.6g}, {metric} {m_hi:.6g}")
     step(f"Pareto front: the least {metric}")
     low = Scaled(problem, ev0, objective_use=use, sense=1.0)
     r_lo = run_start(low, r.u)
+    _feasible_end(study, r_lo, f"the least {metric}", metric)
     m_lo, _ = second(r_lo.u, low)
     done(f"{metric} {m_lo:.6g}")
     eps_grid = np.linspace(m_hi, m_lo, points)
@@ -132,6 +134,18 @@ def pareto(study: DesignStudy, metric: str, points: int, *, progress=None) -> Pa
         x=np.stack(xs),
         wall_s=time.perf_counter() - t0,
         compile_s=compile_s,
+    )
+
+
+def _feasible_end(study: DesignStudy, r, end: str, metric: str) -> None:
+    """Refuse a front whose end is not a feasible design: its epsilon grid would span
+    nothing meaningful (every point warm-starts from an infeasible neighbour)."""
+    if r.feasible:
+        return
+    raise DesignError(
+        f"{study.name}: the front's end, {end}, is infeasible (largest scaled violation "
+        f"{r.violation:.3g}; SLSQP: {r.message}); the front needs both ends feasible: "
+        f"bound {metric} by a constraint, or change the start or the bounds"
     )
 
 
