@@ -28,6 +28,12 @@ same benchmark run on an older checkout with ``--source DIR --out
 results/calibration_before.json``).
 
     python benchmarks/bench_calibration.py [--variants default lm lbfgs adam] [--source DIR]
+        [--repeats N]
+
+``--repeats N`` runs each variant's cold and warm pair N times (each cold run on its own
+empty cache) and reports the run of median wall time for each, with every wall time in
+the JSON (``cold_walls_s``, ``warm_walls_s``): on a shared machine single runs vary by
+up to 2x.
 """
 
 import argparse
@@ -114,21 +120,33 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=["default", "lm", "lbfgs", "adam"])
     parser.add_argument("--source", type=pathlib.Path, default=None)
     parser.add_argument("--out", type=pathlib.Path, default=HERE / "results" / "calibration.json")
+    parser.add_argument(
+        "--repeats", type=int, default=1, help="cold and warm pairs per variant (median)"
+    )
+    parser.add_argument("--label", default=None, help="what RESULTS.md calls this run")
     args = parser.parse_args()
     rows = []
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         for name in args.variants:
             folder = tmp / name
             folder.mkdir()
             study = variant_study(folder, VARIANTS[name])
-            cache = folder / "cache"
-            row = {"variant": name}
-            for phase in ("cold", "warm"):
-                print(f"... {name}: {phase}", file=sys.stderr)
-                out = folder / f"out_{phase}"
-                row[phase] = run_cli(study, out, cache, args.source)
-                shutil.rmtree(out, ignore_errors=True)
+            runs = {"cold": [], "warm": []}
+            for k in range(args.repeats):
+                cache = folder / f"cache{k}"  # each repeat's cold run has an empty cache
+                for phase in ("cold", "warm"):
+                    print(f"... {name}: {phase} ({k + 1}/{args.repeats})", file=sys.stderr)
+                    out = folder / f"out_{phase}"
+                    runs[phase].append(run_cli(study, out, cache, args.source))
+                    shutil.rmtree(out, ignore_errors=True)
+            row = {"variant": name, "repeats": args.repeats}
+            for phase, found in runs.items():
+                # The run of median wall time stands for the phase; every wall is kept.
+                ordered = sorted(found, key=lambda r: r["wall_s"])
+                row[phase] = ordered[(len(ordered) - 1) // 2]
+                row[f"{phase}_walls_s"] = [r["wall_s"] for r in found]
             rows.append(row)
     losses = [r[p]["loss_final"] for r in rows for p in ("cold", "warm") if "loss_final" in r[p]]
     best = min(losses) if losses else None
@@ -137,6 +155,8 @@ def main() -> None:
     doc = {
         "benchmark": "mole-jax calibrate calibration/joint.toml (2 references, 7 parameters)",
         "source": str(args.source) if args.source else "this checkout",
+        "label": args.label,
+        "measured": f"{started} to {time.strftime('%H:%M UTC', time.gmtime())}",
         "machine": {
             "platform": platform.platform(),
             "cpus": os.cpu_count(),
@@ -164,10 +184,17 @@ def table(doc: dict) -> list[str]:
             continue
         ratio = c["loss_final"] / best if best else float("nan")
         failed = f" (failed: {', '.join(c['analysis_errors'])})" if c.get("analysis_errors") else ""
-        out.append(f"| {r['variant']} | {c['optimizer']} | {c['wall_s']:.1f} | {_to_fit(c)} | "
-                   f"{w.get('wall_s', float('nan')):.1f} | {_to_fit(w)} | {c['steps']} | "
+        out.append(f"| {r['variant']} | {c['optimizer']} | {_wall(r, 'cold')} | {_to_fit(c)} | "
+                   f"{_wall(r, 'warm')} | {_to_fit(w)} | {c['steps']} | "
                    f"{c['loss_final']:.4g} | {ratio:.4g} | {c['converged']}{failed} |")  # fmt: skip
     return out
+
+
+def _wall(row: dict, phase: str) -> str:
+    """The phase's (median) wall time, with the range where it was repeated."""
+    walls = row.get(f"{phase}_walls_s") or [row[phase].get("wall_s", float("nan"))]
+    text = f"{row[phase].get('wall_s', float('nan')):.1f}"
+    return text if len(walls) < 2 else f"{text} ({min(walls):.1f}-{max(walls):.1f})"
 
 
 def _to_fit(run: dict) -> str:
@@ -203,17 +230,20 @@ def write_section() -> None:
         'statistics alone (`profile = "none"`); `lbfgs`, `adam` the other optimisers '
         "(no profiles). All output: the process's wall time; fit.json: when `fit.json` with "
         "the fit and its statistics first appeared (written before the profiles, then again "
-        "with them). Targets (issues 11, 21): the default cold under 30 s, warm under 10 s.",
+        "with them). Where a run was repeated, each time is the median run's, with the range "
+        "in brackets. Targets (issues 11, 21): the default cold under 30 s, warm under 10 s.",
         "",
     ]
     docs = [("now", json.loads(now.read_text()))]
     if before.is_file():
         old = json.loads(before.read_text())
-        docs.insert(0, (f"before ({old['source']})", old))
+        docs.insert(0, (old.get("label") or f"before ({old['source']})", old))
     best = min(d["best_loss"] for _, d in docs if d["best_loss"] is not None)
     for label, d in docs:
         m = d["machine"]
-        lines += [f"**{label}** ({m['platform']}, {m['cpus']} CPUs, jax {m['jax']})", "",
+        when = f", {d['measured']}" if d.get("measured") else ""
+        label = d.get("label") or label
+        lines += [f"**{label}** ({m['platform']}, {m['cpus']} CPUs, jax {m['jax']}{when})", "",
                   *table({**d, "best_loss": best}), ""]  # fmt: skip
     lines.append("<!-- calibration:end -->")
     block = "\n".join(lines)

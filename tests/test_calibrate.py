@@ -159,6 +159,14 @@ def test_adam_descends_without_recompiling(reference, recovery):
     assert r.settings["optimizer"] == "adam" and r.settings["schedule"] == "cosine"
     assert not r.converged  # 15 steps are not enough, and the report says so
     assert any("did not converge" in w for w in r.warnings)
+    # The default gradient is the forward-mode Jacobian program's 2 J^T W r; the
+    # reverse-mode program's (compiled once in this file) takes the same steps.
+    rev = mj.calibrate(
+        [mj.Reference(START_CONFIG, reference)], FITTED,
+        solver=mj.Adam(steps=15, learning_rate=0.1, gradient="reverse"), progress=False,
+        profile=None,
+    )  # fmt: skip
+    np.testing.assert_allclose(rev.loss_history, r.loss_history, rtol=1e-8)
 
 
 class _RecordingMeter(AbstractProgressMeter):

@@ -187,6 +187,32 @@ def test_lm_robust_losses_decrease_and_converge(loss):
     assert np.all(np.diff(trace.history[0]) <= 0)
 
 
+def test_initial_damping_relative_to_the_scaling_takes_gauss_newton_steps():
+    """On a loss of large scale (a profile's chi2 is about 1e7 times the fit's loss) the
+    default initial lambda, ``TAU max diag(H)``, damps the first steps by that scale;
+    ``damping=TAU`` (relative to ``D = diag(H)``) takes nearly Gauss-Newton steps from a
+    point near the optimum, as a profile's grid point is."""
+    t = np.linspace(0, 1, 21)
+    data = 3e3 * (2 * t + 1 + 0.01 * np.sin(7 * t))
+
+    def line(u):
+        res = 3e3 * (u[:, :1] * t + u[:, 1:]) - data
+        jac = 3e3 * np.stack([np.broadcast_to(t, res.shape), np.ones_like(res)], axis=2)
+        return _lm.Evaluation(res, jac, [res[:, None]], np.ones(len(u), bool), jac)
+
+    objective = _lm.LeastSquares(np.ones(t.size))
+    start = np.array([[1.9, 1.1]])
+    rule = Convergence(ftol=1e-10)
+    default = _lm.levenberg_marquardt(line, start, objective, 100, rule, QuietProgressMeter())
+    small = _lm.levenberg_marquardt(line, start, objective, 100, rule, QuietProgressMeter(),
+                                    damping=_lm.TAU)  # fmt: skip
+    exact = np.linalg.lstsq(np.stack([t, np.ones_like(t)], 1), data / 3e3, rcond=None)[0]
+    for trace in (default, small):
+        assert trace.converged[0], trace.reasons
+        np.testing.assert_allclose(trace.u[0], exact, rtol=1e-6)
+    assert small.iterations <= 3 < 10 <= default.iterations, (small.iterations, default.iterations)
+
+
 def test_profile_interval_of_a_parabola_is_the_wald_interval():
     # delta chi2 = (log p - log p0)^2 / s^2: the 95 % interval is p0 exp(+-1.96 s).
     p0, s = 3.0, 0.2

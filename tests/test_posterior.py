@@ -167,6 +167,30 @@ def test_posterior_nc_round_trip(posterior, tmp_path):
     assert png.stat().st_size > 10_000
 
 
+def test_forward_and_reverse_gradients_of_the_log_density_agree(problem, optimum):
+    """The sampler's gradient in forward mode (the default for few parameters) equals
+    reverse mode's, and a gradient check by central differences."""
+    from mole_jax._calibrate._posterior import _density
+
+    p, errors, _ = optimum
+    u = problem.to_transformed(p)
+    target = _density.Target(
+        objective=problem.objective, kappa=(jnp.full(6, 1.0 / NOISE),), weight=jnp.ones(1),
+        center=jnp.asarray(u), sqrt_cov=jnp.diag(jnp.asarray([0.01, 0.02])), prior_only=False,
+    )  # fmt: skip
+    z = jnp.array([0.7, -0.4])
+    (vf, okf), gf = jax.jit(lambda z: _density.value_and_grad(target, z, "forward"))(z)
+    (vr, okr), gr = jax.jit(lambda z: _density.value_and_grad(target, z, "reverse"))(z)
+    assert bool(okf) and bool(okr)
+    assert float(vf) == pytest.approx(float(vr), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(gf), np.asarray(gr), rtol=1e-8)
+    value = jax.jit(lambda z: target(z)[0])
+    h = 1e-4
+    fd = [(value(z + h * e) - value(z - h * e)) / (2 * h) for e in jnp.eye(2)]
+    np.testing.assert_allclose(np.asarray(gf), np.asarray(fd), rtol=1e-5)
+    assert _density.FORWARD_MAX >= 2  # this problem's sampler uses forward mode
+
+
 def test_failed_point_has_minus_inf_and_zero_gradient(problem, optimum):
     target = _posterior._density.Target(
         objective=problem.objective, kappa=(jnp.zeros(6),), weight=jnp.zeros(1),

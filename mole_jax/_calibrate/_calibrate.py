@@ -88,7 +88,8 @@ def calibrate(
     - `parameters`: keys; a list key fits every component, ``"control.kp[1]"`` one.
     - `solver`: the optimiser, with its step budget and convergence rule:
       `LevenbergMarquardt` (default: on the forward-mode Jacobian, `_lm`), `LBFGS` or
-      `Adam` (on the reverse-mode gradient).
+      `Adam` (on the same program's gradient, or the reverse-mode one: their
+      `gradient`).
     - `robust`: a `Robust` loss (Huber's or Cauchy's, its ``delta`` given or estimated
       from the residuals by refits); None: least squares.
     - `multistart`: fit from several starting points at once (`MultiStart`; the first
@@ -101,7 +102,7 @@ def calibrate(
     - `outlier_threshold`: samples whose residual exceeds this many robust standard
       deviations are reported (`_outliers`).
     - `checkpoints`: ``diffrax.RecursiveCheckpointAdjoint(checkpoints=...)`` of the
-      reverse-mode gradient (`LBFGS`, `Adam`).
+      reverse-mode gradient (`LBFGS`, `Adam` with ``gradient="reverse"``).
     - `progress`: True (a text meter on stderr), False (quiet), an
       `AbstractProgressMeter`, or a callable ``f(step, loss, max |dL/du|)`` called after
       each accepted step.

@@ -283,6 +283,7 @@ def levenberg_marquardt(
     callback: Callable | None = None,
     single: Evaluate | None = None,
     one_at_a_time: bool = False,
+    damping: float | None = None,
 ) -> Trace:
     """Minimise `objective` from each row of ``u0`` ``(B, P)`` (see the module docstring).
 
@@ -297,6 +298,7 @@ def levenberg_marquardt(
     fit ends when its slowest member does, and a profile's last members creep on alone.
     ``one_at_a_time``: evaluate the active members with ``single`` from the first
     iteration (where the batch's own program is not compiled: it never is then).
+    ``damping``: the initial ``lambda`` of every member (default: ``TAU max diag(H)``).
     """
     u = np.array(u0, dtype=float, copy=True)
     n_b = u.shape[0]
@@ -307,7 +309,7 @@ def levenberg_marquardt(
     ok = finite_members(ev, value, h, g)
     h, g = _sanitised(h, g, ok)
     feasible = ok.copy()
-    m = _Members(n_b, np.maximum(np.diagonal(h, axis1=1, axis2=2), 1e-300), ok, steps)
+    m = _Members(n_b, np.maximum(np.diagonal(h, axis1=1, axis2=2), 1e-300), ok, steps, damping)
     history = [[float(v)] for v in value]
     k = 0
     if steps:
@@ -364,9 +366,9 @@ class _Members:
     count of accepted steps and of quiet ones in a row, and its verdict (active,
     converged, the reason)."""
 
-    def __init__(self, n_b: int, d: np.ndarray, ok: np.ndarray, steps: int):
+    def __init__(self, n_b, d, ok, steps, damping=None):
         self.d = d
-        self.lam = TAU * d.max(axis=1)
+        self.lam = TAU * d.max(axis=1) if damping is None else np.full(n_b, float(damping))
         self.nu = np.full(n_b, 2.0)
         self.active = ok.copy()
         self.converged = np.zeros(n_b, bool)

@@ -445,18 +445,18 @@ class GaussNewton:
 
 def gradient_source(solver: Adam | LBFGS, problem) -> tuple[Evaluate, Hessian | None]:
     """What the optimiser evaluates, and the Gauss-Newton Hessian for `LBFGS`'s whitening:
-    for L-BFGS with ``gradient = "forward"``, both from the forward-mode Jacobian program
-    (`GaussNewton`, falling back on the reverse-mode gradient where only the Jacobian is
-    not finite); otherwise the reverse-mode value-and-gradient (the Hessian, for
-    L-BFGS, from the Jacobian program where the whitening is computed)."""
-    if not isinstance(solver, LBFGS):
-        return problem.loss_and_grad, None
+    with ``gradient = "forward"``, the loss and gradient from the forward-mode Jacobian
+    program (`GaussNewton`, falling back on the reverse-mode gradient where only the
+    Jacobian is not finite); otherwise the reverse-mode value-and-gradient (the Hessian,
+    for L-BFGS, from the Jacobian program where the whitening is computed). Adam needs no
+    Hessian."""
     o = problem.objective
     lsq = LeastSquares(problem.row_weights(), o.loss, float(o.delta))
     model = GaussNewton(problem.evaluate, lsq, problem.loss_and_grad)
+    hessian = model.hessian if isinstance(solver, LBFGS) else None
     if solver.gradient == "forward":
-        return model, model.hessian
-    return problem.loss_and_grad, model.hessian
+        return model, hessian
+    return problem.loss_and_grad, hessian
 
 
 def make_optimiser(

@@ -8,8 +8,8 @@ a robust fit (`Robust`), a multi-start fit (`MultiStart`) and profile likelihood
 Their values are not structure of a compiled program: a new step budget, tolerance,
 learning rate, robust scale, seed or profile range reuses the compiled residuals,
 Jacobian and gradient (`_problem`). `Robust.loss` is structure of the reverse-mode
-gradient (Adam's, and L-BFGS's with ``gradient="reverse"``; Levenberg-Marquardt and
-L-BFGS's forward-mode gradient apply the loss on the host), and
+gradient (L-BFGS's and Adam's with ``gradient="reverse"``; Levenberg-Marquardt and the
+forward-mode gradient apply the loss on the host), and
 `MultiStart.starts` above 16 is a batch size (a new one compiles the batch's program;
 up to 16 starts, and the profiles' grid points, run on the fit's one-point program).
 """
@@ -118,25 +118,30 @@ class LBFGS(_Solver):
 
 
 class Adam(_Solver):
-    """Adam on the reverse-mode gradient with a decaying learning rate (`_optimisers`);
-    a step whose run fails is undone and the rate halved. For noisy or stochastic
-    objectives (where a line search cannot work), very many parameters, and a robust
-    first phase from far off; on least-squares fits `LevenbergMarquardt` and `LBFGS`
-    converge where Adam's budget ends short of the minimum.
+    """Adam with a decaying learning rate (`_optimisers`); a step whose run fails is
+    undone and the rate halved. For noisy or stochastic objectives (where a line search
+    cannot work), very many parameters, and a robust first phase from far off; on
+    least-squares fits `LevenbergMarquardt` and `LBFGS` converge where Adam's budget ends
+    short of the minimum.
 
     - `steps`, `ftol`, `gtol`, `patience`: as `LevenbergMarquardt`'s.
     - `learning_rate`: the initial rate in ``u`` (0.05: about 5 % relative change per
       step of a log-transformed parameter).
     - `schedule`: ``"cosine"`` (to 1 % of the rate over `steps`), ``"exponential"``
       (halving every quarter of `steps`) or ``"constant"``.
+    - `gradient`: as `LBFGS`'s: ``"forward"`` (default, ``2 J^T W r`` from the
+      forward-mode Jacobian program) or ``"reverse"`` (the reverse-mode
+      value-and-gradient: cheaper only for many parameters).
     """
 
     learning_rate: float = 0.05
     schedule: str = "cosine"
+    gradient: str = "forward"
 
     def __check_init__(self):
         _check("Adam", "learning_rate", check_positive, self.learning_rate)
         _check("Adam", "schedule", check_choice, self.schedule, SCHEDULES)
+        _check("Adam", "gradient", check_choice, self.gradient, GRADIENTS)
 
 
 #: The optimisers `calibrate` takes, by their study-file name (``optimizer = ...``), the

@@ -24,13 +24,17 @@ either sign, are not). Each grid point is a Levenberg-Marquardt fit with the par
 held (`_lm`) on the fit's compiled program of one point, by continuation: the point at
 the fit first, from the fit, then outward on each side, each from its inner neighbour's
 optimum, the others moved as the Gauss-Newton model there says they compensate (along a
-valley, the valley), inside their bounds. A side stops at its first point whose chi2 is
-more than `CHI2_95` above the lowest found so far (the interval's end lies inside it,
-and it only rises against a lower minimum found later); the points beyond it are left
-off the reported grid. A grid point whose run fails (or whose Jacobian is not finite) at
-its start is infeasible: it is not fitted, its ``delta_chi2`` is ``None`` and it is
-listed in ``infeasible``, and the next point starts from the last optimum; the interval
-and the explored range are read off the feasible points.
+valley, the valley), inside their bounds. Each grid point's fit starts with a small
+damping (``lambda`` = `_lm.TAU`, relative to ``diag(H)``: it starts near its conditional
+optimum, and the fit's own rule, ``TAU max diag(H)``, grows with the scale of the loss:
+on the chi2 scale, about 1e7 times the fit's loss, its first steps crawled), and stops
+once its chi2 is resolved to `CHI2_RESOLUTION` (0.01). A side stops at its first
+point whose chi2 is more than `CHI2_95` above the lowest found so far (the interval's
+end lies inside it, and it only rises against a lower minimum found later); the points
+beyond it are left off the reported grid. A grid point whose run fails (or whose
+Jacobian is not finite) at its start is infeasible: it is not fitted, its ``delta_chi2``
+is ``None`` and it is listed in ``infeasible``, and the next point starts from the last
+optimum; the interval and the explored range are read off the feasible points.
 """
 
 import dataclasses
@@ -40,12 +44,15 @@ import numpy as np
 
 from .._errors import ConfigError
 from .._progress import QuietProgressMeter
-from ._lm import Evaluation, LeastSquares, levenberg_marquardt
+from ._lm import TAU, Evaluation, LeastSquares, levenberg_marquardt
 from ._options import ProfileLikelihood
 from ._statistics import RELATIVE_ERROR_WARN, Statistics, residual_sigma
 
 #: chi-square quantile (1 degree of freedom) of the 95 % profile interval.
 CHI2_95 = 3.841458820694124
+#: How closely each grid point's fit resolves its chi2 (the convergence rule's ``ftol``
+#: is this over the fit's chi2): 0.26 % of `CHI2_95`, far below what moves an interval.
+CHI2_RESOLUTION = 0.01
 #: The default plausible range of a profile (`ProfileLikelihood.range`, the study's
 #: ``profile_range``): its grid stays within this factor of the fitted value either way.
 PROFILE_RANGE = ProfileLikelihood().range
@@ -218,6 +225,8 @@ def _one_profile(problem, final, u_fit, p_fit, stats, name, options, solver, met
     held = np.zeros((1, len(problem.names)), bool)
     held[0, j] = True
     objective = dataclasses.replace(chi2, held=held)
+    # A grid point's fit needs its chi2 to CHI2_RESOLUTION, not to the fit's ftol.
+    rule = dataclasses.replace(solver.convergence, ftol=CHI2_RESOLUTION / max(chi2_fit, 1.0))
     n = len(values)
     i_fit = int(np.argmin(np.abs(np.log(values) - math.log(p_fit[j]))))
     found = np.full(n, np.nan)
@@ -230,7 +239,7 @@ def _one_profile(problem, final, u_fit, p_fit, stats, name, options, solver, met
         h = jq.T @ (jq * weights[:, None])  # Gauss-Newton Hessian in q (log p)
         u0 = conditional_start(problem, h, problem.coordinates(u_from)[0], j, values[i])
         trace = levenberg_marquardt(
-            problem.evaluate, u0[None], objective, solver.steps, solver.convergence, quiet
+            problem.evaluate, u0[None], objective, solver.steps, rule, quiet, damping=TAU
         )
         done[i] = True
         if not (trace.feasible[0] and trace.evaluation.ok[0] and np.isfinite(trace.value[0])):

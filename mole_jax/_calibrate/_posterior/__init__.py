@@ -47,9 +47,12 @@ slow windows) and ``draws`` NUTS draws (`NUTS`). The chains run vmapped, as one 
 (every chain's gradient of a step in one batched solve), in chunks of `CHUNK` steps of
 one compiled function (parameters and data as arrays: new values, starts, seeds, noise,
 target acceptance or step counts do not recompile; a new ``max_tree_depth`` or number of
-chains does). The solve's reverse-mode gradient is the loss's
-(``diffrax.RecursiveCheckpointAdjoint``). A failed run (ok flag false, non-finite value
-or gradient) has log density ``-inf`` and gradient 0: NUTS rejects it (as a divergence).
+chains does). The log density's gradient is forward mode through the solve
+(``diffrax.ForwardMode``, one tangent per parameter) for up to `_density.FORWARD_MAX`
+parameters, reverse mode (``diffrax.RecursiveCheckpointAdjoint``) above: the same
+derivative, at the cost that grows with the parameters or the fixed one. A failed run
+(ok flag false, non-finite value or gradient) has log density ``-inf`` and gradient 0:
+NUTS rejects it (as a divergence).
 
 Diagnostics (ArviZ): rank-normalised split R-hat, bulk and tail ESS per parameter,
 divergences, mean acceptance rate, the step sizes, how often the tree depth hit its cap.

@@ -4,6 +4,7 @@ runs (`guarded`). The package docstring states the model."""
 
 from collections.abc import Callable, Sequence
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -40,9 +41,10 @@ class Target(eqx.Module):
     sqrt_cov: jax.Array  # L
     prior_only: bool = eqx.field(static=True)
 
-    def __call__(self, z):
+    def __call__(self, z, adjoint: diffrax.AbstractAdjoint | None = None):
         """``(log density, ok)``: log likelihood + log prior in ``u`` (the constant
-        ``log |L|`` dropped), and whether the point is usable."""
+        ``log |L|`` dropped), and whether the point is usable. ``adjoint``: how the
+        solves are differentiated (default: the objective's, reverse mode)."""
         u = self.center + self.sqrt_cov @ z
         inside = jnp.all(jnp.abs(u - self.center) <= U_BOX)
         # Outside the box the value is discarded: evaluate a safe point instead.
@@ -51,7 +53,7 @@ class Target(eqx.Module):
         lp = log_prior_u(u, kinds)
         if self.prior_only:
             return lp, inside
-        res, _, ok = self.objective.residuals(self.objective.to_natural(u))
+        res, _, ok = self.objective.residuals(self.objective.to_natural(u), adjoint)
         ll = sum(
             -0.5 * self.weight[i] * jnp.sum((r * k) ** 2)
             for i, (r, k) in enumerate(zip(res, self.kappa, strict=True))
@@ -59,9 +61,33 @@ class Target(eqx.Module):
         return lp + ll, inside & ok
 
 
-def guarded(target: Target) -> Callable:
+#: Up to this many parameters the log density's gradient is taken in forward mode (one
+#: tangent per parameter, pushed through one solve with `diffrax.ForwardMode`), above it
+#: in reverse mode: forward mode's cost grows with the parameters (about a quarter of a
+#: run each), reverse mode's is a fixed multiple of a run (about six), so forward mode
+#: is the cheaper one to about 20 (benchmarks/RESULTS.md, "The posterior's gradient").
+FORWARD_MAX = 16
+
+
+def value_and_grad(target: Target, z, mode: str = "auto"):
+    """``((log density, ok), gradient)`` of ``target`` at ``z``, in forward mode
+    (``"forward"``; ``"auto"`` where ``z`` has at most `FORWARD_MAX` components) or
+    reverse mode (``"reverse"``): the same derivative, to rounding."""
+    if mode == "reverse" or (mode == "auto" and z.shape[0] > FORWARD_MAX):
+        return jax.value_and_grad(target, has_aux=True)(z)
+
+    def push(tangent):
+        return jax.jvp(lambda v: target(v, diffrax.ForwardMode()), (z,), (tangent,), has_aux=True)
+
+    basis = jnp.eye(z.shape[0], dtype=z.dtype)
+    value, grad, ok = jax.vmap(push, out_axes=(None, 0, None))(basis)
+    return (value, ok), grad
+
+
+def guarded(target: Target, mode: str = "auto") -> Callable:
     """``z -> log density`` with ``-inf`` and a zero gradient where the point is not
-    usable (a failed or non-finite run: its gradient may hold NaN from the solve)."""
+    usable (a failed or non-finite run: its gradient may hold NaN from the solve); its
+    gradient by `value_and_grad` in ``mode``."""
 
     def good_value(value, grad, ok):
         good = ok & jnp.isfinite(value) & jnp.all(jnp.isfinite(grad))
@@ -73,7 +99,7 @@ def guarded(target: Target) -> Callable:
         return jnp.where(ok & jnp.isfinite(value), value, -jnp.inf)
 
     def fwd(z):
-        (value, ok), grad = jax.value_and_grad(target, has_aux=True)(z)
+        (value, ok), grad = value_and_grad(target, z, mode)
         value, grad = good_value(value, grad, ok)
         return value, grad
 
