@@ -85,8 +85,13 @@ class _Carry(eqx.Module):
 # The chains run as one vmapped batch: each NUTS step's log-density gradients of every
 # chain are one batched solve (a batch's gradients are finite: docs/gradients.md).
 
+#: XLA's options for the sampler's programs: at optimisation level 1 a chunk of NUTS
+#: steps ran about 20 % faster and compiled as fast (benchmarks/RESULTS.md, "The
+#: posterior's gradient").
+XLA_OPTIONS = {"xla_backend_optimization_level": 1}
 
-@eqx.filter_jit
+
+@eqx.filter_jit(compiler_options=XLA_OPTIONS)
 def init_chains(z0, step_size, keys, target: Target):
     """Every chain's first NUTS state; a start whose density is not finite is moved to
     ``z = 0`` (``p_start``). The last row of ``z0`` is that fallback."""
@@ -106,7 +111,7 @@ def _expand(flag, like):
     return flag.reshape(flag.shape + (1,) * (like.ndim - flag.ndim))
 
 
-@eqx.filter_jit
+@eqx.filter_jit(compiler_options=XLA_OPTIONS)
 @eqx.debug.assert_max_traces(max_traces=None)
 def chunk(carry: _Carry, schedule, target: Target, target_accept, max_depth: int):
     """`CHUNK` steps of every chain. ``schedule`` per step: (warmup, slow, window_end,
