@@ -25,19 +25,20 @@ run (``benchmarks/RESULTS.md``, "Numbers behind the source").
   atomically (temporary name, then rename), so concurrent processes (Dask workers) can
   share the directory. Deleting it is always safe.
 
-**Executables.** Loading an export still costs its lowering (parsing the exported
-module, wrapping it in a new one, hashing that for XLA's cache: most of what a warm sweep
-spends loading its chunk program). So where
-XLA compiled a program afresh in this process, `compile_cached` also keeps the compiled
-executable itself (``jax.experimental.serialize_executable``) in ``<cache>/executables/``,
-under the export's key plus what the executable is built for (jaxlib, the backend's
-platform version, the devices, the CPU's model and feature flags), and a later process
-loads that, with neither tracing nor lowering. An executable that XLA served from JAX's
-persistent cache is not kept: re-serialised, it loses functions of its code (running the
-copy fails with "Function ... not found"), so a fresh compile is recognised by JAX's own
-monitoring event for cache hits, counted per thread (`_HITS`). A file that fails to load
-is ignored (the export path runs, as without it). These files are pickles that run code
-when loaded, like JAX's cache entries: the cache folder is trusted as the user's own.
+**Executables.** Loading an export still costs its lowering (parsing the exported module,
+wrapping it in a new one, hashing that for XLA's cache: most of what a warm sweep spends
+loading its chunk program). So where XLA compiled a program afresh in this process,
+`compile_cached` also keeps the compiled executable itself
+(``jax.experimental.serialize_executable``) in ``<cache>/executables/``, under the
+export's key plus what the executable is built for (jaxlib, the backend's platform
+version, the devices, the CPU's model and feature flags, ``XLA_FLAGS``), and a later
+process loads that, with neither tracing nor lowering. An executable that XLA served from
+JAX's persistent cache is not kept: re-serialised, it loses functions of its code
+(running the copy fails with "Function ... not found"), so a fresh compile is recognised
+by JAX's own monitoring event for cache hits, counted per thread (`_HITS`). A file that
+fails to load is ignored (the export path runs, as without it). These files are pickles
+that run code when loaded, like JAX's cache entries: the cache folder is trusted as the
+user's own.
 
 A program that cannot be exported (one that calls back into Python) is traced in every
 process, as a plain ``jax.jit`` would be.
@@ -152,7 +153,9 @@ def _cpu_key() -> str:
 
 def _machine_key(devices) -> str:
     """What a compiled executable depends on beyond its program: see the module
-    docstring."""
+    docstring. ``XLA_FLAGS`` too: it sets XLA's defaults (an optimisation level, say),
+    so an executable built under other flags is other code (JAX's own cache keys it
+    likewise)."""
     client = devices[0].client
     return "|".join(
         [
@@ -160,6 +163,7 @@ def _machine_key(devices) -> str:
             client.platform_version,
             _cpu_key(),
             repr([(d.platform, d.id) for d in devices]),
+            " ".join(sorted(os.environ.get("XLA_FLAGS", "").split())),
         ]
     )
 

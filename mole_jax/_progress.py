@@ -150,7 +150,9 @@ class TextProgressMeter(AbstractProgressMeter):
             self._write(f"    done in {tail}\n")
 
     def message(self, text):
-        self._write(f"... {text}\n")
+        # On a terminal a task's line may be in place (a message from another thread):
+        # the message replaces it, and the task's next step draws it again below.
+        self._write(f"\r\033[K... {text}\n" if self.tty else f"... {text}\n")
 
 
 def progress_meter(quiet: bool = False) -> AbstractProgressMeter:

@@ -55,19 +55,23 @@ def test_run_killed_during_the_profiles_keeps_the_fit(tmp_path):
     cmd = [sys.executable, "-c", "import sys; from mole_jax.cli import main; sys.exit(main())",
            "calibrate", str(tmp_path / "study.toml"), "--out", str(out)]  # fmt: skip
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    seen = []
+    seen, first = [], None
     try:
         for line in proc.stderr:
             seen.append(line)
             if "the fit is written to" in line:
-                # Killed at once: in the profiles, which follow that line.
+                # fit.json is there before the line says so (the figures come later).
+                first = json.loads((out / "fit.json").read_text())
+            if "the fit's figures and fit.html are written" in line:
+                # Killed at once: in the profiles, which run while the figures are drawn.
                 os.kill(proc.pid, signal.SIGKILL)
                 break
     finally:
         proc.kill()
         proc.wait()
     assert proc.returncode == -signal.SIGKILL, "".join(seen)
-    assert "damping.ctheta follow" in seen[-1], "".join(seen)
+    assert first is not None and first["profiles_pending"] == ["damping.ctheta"], "".join(seen)
+    assert any("the profiles of damping.ctheta run" in line for line in seen), "".join(seen)
     doc = json.loads((out / "fit.json").read_text())
     assert set(doc["parameters"]) == {"damping.cx", "damping.ctheta"}
     assert abs(doc["parameters"]["damping.cx"] - 10.0) < 1.0, doc["parameters"]

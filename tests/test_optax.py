@@ -76,3 +76,53 @@ def test_lbfgs_gradient_option_is_checked():
     assert mj.LBFGS().gradient == "forward"
     with pytest.raises(mj.ConfigError, match=r"LBFGS\.gradient must be one of"):
         mj.LBFGS(gradient="backward")
+
+
+def _search(phi, dphi):
+    """A line search along ``phi(eta)`` (its derivative ``dphi``) from ``eta = 0``: the
+    point ``u = [0]``, the direction ``d = [-1]`` (a trial ``u - eta d`` is ``[eta]``)."""
+    from mole_jax._calibrate._optimisers import _WolfeSearch
+
+    def evaluate(u):
+        return phi(u[0]), np.array([dphi(u[0])]), True
+
+    start = Point(np.zeros(1), phi(0.0), np.array([dphi(0.0)]))
+    return _WolfeSearch(evaluate, start, np.array([-1.0]), dphi(0.0))
+
+
+def test_line_search_backtracks_as_far_as_a_smooth_loss_needs():
+    # A parabola with its minimum at 1e-4: from eta = 1 the search shrinks the step
+    # over several trials, each lower than the last, to a point of sufficient decrease.
+    search = _search(lambda e: (e - 1e-4) ** 2, lambda e: 2 * (e - 1e-4))
+    found = search.run(1.0)
+    assert found is not None and found.value < 1e-8
+    assert 3 < search.evals < 15
+
+
+def test_line_search_stops_where_the_loss_is_rough_at_its_scale():
+    # A descent of slope -1e-6 under a roughness of 1e-3: no trial above eta ~ 1e-3 can
+    # show the decrease, and a shorter trial no lower than a longer one says so.
+    rough = [5e-4, 9e-4, 2e-4, 7e-4, 3e-4, 8e-4, 1e-4, 6e-4, 4e-4, 9e-4, 5e-4, 2e-4, 8e-4]
+    seen = []
+
+    def phi(e):
+        if e == 0.0:
+            return 1.0
+        seen.append(e)
+        return 1.0 - 1e-6 * e + rough[len(seen) % len(rough)]
+
+    search = _search(phi, lambda e: -1e-6)
+    assert search.run(1.0) is None
+    assert search.evals <= 3  # the budget is 15
+
+
+def test_line_search_takes_a_decrease_when_curvature_is_not_met_soon():
+    # Sufficient decrease at every trial, but a derivative (as a rough loss's gradient
+    # can be) that never meets the curvature condition: the bracket is zoomed for
+    # `CURVATURE_TRIALS` more trials, then the lowest point is taken.
+    from mole_jax._calibrate._optimisers import CURVATURE_TRIALS
+
+    search = _search(lambda e: 1.0 - e, lambda e: -1.0 if e == 0.0 else 5.0)
+    found = search.run(1e-3)
+    assert found is not None and found.value == pytest.approx(1.0 - 1e-3)
+    assert search.evals == 1 + CURVATURE_TRIALS

@@ -273,6 +273,33 @@ def test_new_sampler_values_do_not_recompile(problem, optimum):
     assert counts[1] == counts[0], counts
 
 
+def test_chains_split_over_devices_equal_the_chains_on_one_device(
+    problem, optimum, posterior, monkeypatch
+):
+    # The suite's setup makes one CPU device per core: the fixture's 4 chains ran split
+    # over them (each device its own loops), here all on one. Each chain's arithmetic is
+    # its own either way, so the draws are the same, to rounding: XLA vectorises a batch
+    # of 2 chains otherwise than one of 4 (measured: 3 of 800 draws differ, by 1.3e-12).
+    devices = _posterior._sampler.chain_devices(CHAINS)
+    if not devices:
+        pytest.skip("one CPU device: the chains are never split")
+    assert len(devices) >= 2 and CHAINS % len(devices) == 0
+    monkeypatch.setattr(_posterior._sampler, "chain_devices", lambda n: ())
+    sampler = mj.NUTS(chains=CHAINS, warmup=WARMUP, draws=DRAWS, seed=1)
+    one = mj.sample_posterior(problem, optimum[0], sampler, progress=False)
+    np.testing.assert_allclose(one.samples, posterior.samples, rtol=1e-9, atol=0)
+
+
+def test_a_run_traces_its_chunk_of_steps_once(problem, optimum):
+    # The chains' first carry (from `init_chains`) has the types of the carry a chunk
+    # returns: with a weakly typed step size it did not, and the second chunk was traced
+    # and compiled anew (about 12 s of a study (h) posterior).
+    before = eqx.debug.get_num_traces(_posterior._sampler.chunk)
+    sampler = mj.NUTS(chains=CHAINS + 1, warmup=WARMUP, draws=10, seed=3)
+    mj.sample_posterior(problem, optimum[0], sampler, prior_only=True, progress=False)
+    assert eqx.debug.get_num_traces(_posterior._sampler.chunk) == before + 1
+
+
 def _data(problem) -> dict:
     r = problem.refs[0]
     return {"t": r.ts, **{c: r.obs[:, i] for i, c in enumerate(("x", "y", "theta"))}}

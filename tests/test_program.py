@@ -250,3 +250,20 @@ def test_an_executable_is_kept_per_cpu_and_devices(tmp_path, monkeypatch, reques
     devices = jax.devices()
     if len(devices) > 1:  # another device is another executable too
         assert _program._machine_key(devices[:1]) != _program._machine_key(devices[1:2])
+
+
+def test_an_executable_is_kept_per_xla_flags(monkeypatch):
+    # XLA_FLAGS sets XLA's defaults (here its optimisation level): an executable built
+    # under other flags is other code, which a process with these must not load.
+    import jax
+
+    devices = jax.devices()[:1]
+    before = _program._machine_key(devices)
+    flags = os.environ.get("XLA_FLAGS", "")
+    monkeypatch.setenv("XLA_FLAGS", f"{flags} --xla_backend_optimization_level=0")
+    assert _program._machine_key(devices) != before
+    # The flags' order is not part of it.
+    monkeypatch.setenv("XLA_FLAGS", f"--xla_backend_optimization_level=0 {flags}")
+    reordered = _program._machine_key(devices)
+    monkeypatch.setenv("XLA_FLAGS", f"{flags} --xla_backend_optimization_level=0")
+    assert _program._machine_key(devices) == reordered

@@ -13,7 +13,8 @@ value-and-gradient (parameters as data), on the host.
   ``H = 2 J^T W J`` of the loss (``u = u_s + C z``, ``C^T H C = I`` over the directions
   the data determine, `Whitening`), with a line search for the strong Wolfe conditions on
   the host (bracketing, then zoom by safeguarded cubic interpolation: Nocedal & Wright,
-  *Numerical Optimization*, Algorithms 3.5-3.6), each trial one call of the compiled
+  *Numerical Optimization*, Algorithms 3.5-3.6; stopped early where the loss is rough at
+  the scale of its trials, `_WolfeSearch`), each trial one call of the compiled
   program that gives the loss and gradient, whose gradient the curvature condition reads
   at no extra cost (``optax.lbfgs``'s in-graph zoom line search would compile the solve
   and its gradient a second time). The curvature condition keeps every pair L-BFGS
@@ -194,6 +195,9 @@ class LBFGSState(NamedTuple):
 #: the curvature condition is seldom met within the loss's roughness: a longer search
 #: spends evaluations on gains of 1e-6 of the loss, and then its lowest point is taken).
 WOLFE_C1, WOLFE_C2, LINE_SEARCH_EVALS = 1e-4, 0.9, 15
+#: Once a trial decreases the loss enough, at most this many more trials seek the
+#: curvature condition before that point is taken (`_WolfeSearch`).
+CURVATURE_TRIALS = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -308,12 +312,31 @@ class LBFGSStepper:
 
 
 class _WolfeSearch:
-    """One strong-Wolfe line search (Nocedal & Wright, Algorithms 3.5 and 3.6)."""
+    """One strong-Wolfe line search (Nocedal & Wright, Algorithms 3.5 and 3.6), which
+    stops early where the loss is rough at the scale of its trials.
+
+    The loss is a solve's output under adaptive step sizes: along a direction it is
+    smooth down to a roughness (on ``calibration/joint.toml`` near its minimum, about 1e-5
+    to 1e-4 of the loss), below which bisecting a bracket only samples that roughness.
+    There a search used to spend its whole budget: 11 of 60 searches of an L-BFGS fit
+    took 15 trials each, 165 of its 235 evaluations, for gains of at most 3e-5 of the
+    loss or none. So:
+
+    - shrinking the step from a trial that failed sufficient decrease, a shorter trial
+      that is no lower than it means the values no longer follow ``phi(0) + eta phi'(0)
+      + O(eta^2)`` (on a smooth ``phi`` with ``phi'(0) < 0`` the excess over ``phi(0)``
+      falls toward ``eta phi'(0)`` as ``eta`` shrinks): the search stops, returning its
+      lowest point with sufficient decrease if any (None: no decrease, which the caller
+      treats as a stall);
+    - with a point of sufficient decrease in hand, at most `CURVATURE_TRIALS` more trials
+      seek the curvature condition, then that point is taken (as when the budget ends).
+    """
 
     def __init__(self, evaluate: Evaluate, point: Point, d: np.ndarray, dphi0: float):
         self.evaluate, self.point, self.d, self.dphi0 = evaluate, point, d, dphi0
         self.evals = 0
         self.best: Point | None = None  # the lowest point with sufficient decrease
+        self._found_at: int | None = None  # evaluations when `best` was first set
 
     def _at(self, eta: float) -> tuple[float, float, Point | None]:
         """``phi(eta)``, ``phi'(eta)`` and the point (``inf``, 0, None if the run fails)."""
@@ -325,7 +348,15 @@ class _WolfeSearch:
         p = Point(trial, value, grad)
         if self._armijo(eta, value) and (self.best is None or value < self.best.value):
             self.best = p
+            if self._found_at is None:
+                self._found_at = self.evals
         return value, -float(grad @ self.d), p
+
+    def _spent(self) -> bool:
+        """The budget is used up, or the curvature trials after a sufficient decrease."""
+        return self.evals >= LINE_SEARCH_EVALS or (
+            self._found_at is not None and self.evals - self._found_at >= CURVATURE_TRIALS
+        )
 
     def _armijo(self, eta: float, value: float) -> bool:
         return value <= self.point.value + WOLFE_C1 * eta * self.dphi0
@@ -352,10 +383,12 @@ class _WolfeSearch:
     def _zoom(self, lo, hi) -> Point | None:
         """Shrink the bracket ``[lo, hi]`` (``lo`` with sufficient decrease and the lower
         loss) until a trial satisfies both conditions."""
-        while self.evals < LINE_SEARCH_EVALS:
+        while not self._spent():
             eta = _cubic_min(lo, hi)
             phi, dphi, p = self._at(eta)
             if p is None or not self._armijo(eta, phi) or phi >= lo[1]:
+                if p is not None and eta < hi[0] and phi >= hi[1] and lo[0] == 0.0:
+                    return self.best  # no lower than the longer trial: the roughness
                 hi = (eta, phi if p is not None else np.inf, dphi)
                 continue
             if self._curvature(dphi):

@@ -5,9 +5,10 @@ import argparse
 import json
 import pathlib
 import sys
+import threading
 import time
 
-from .._progress import AbstractProgressMeter
+from .._progress import AbstractProgressMeter, QuietProgressMeter
 from ._output import add_output_arguments, resolve_output
 
 _HELP = """\
@@ -72,9 +73,10 @@ before and after, residuals with outliers circled), profiles.png and loss_histor
 with --posterior also posterior.nc (ArviZ InferenceData: NUTS draws, R-hat, ESS,
 divergences) and posterior_corner.png, and the posterior's summary in fit.json.
 
-The fit and its statistics are written (fit.json, the figures, fit.html) before the
-profile likelihoods run, then again with them: a run stopped during the profiles keeps
-the fit (fit.json's profiles_pending names the profiles it lacks).
+The fit and its statistics are written before the profile likelihoods run (fit.json at
+once, the figures and fit.html while the profiles run), then again with them: a run
+stopped during the profiles keeps the fit (fit.json's profiles_pending names the profiles
+it lacks).
 
 Once the fit exists it is always written. An analysis of it that fails (statistics,
 outliers, multi-start bookkeeping, a profile, the sensor report, the plots, the
@@ -88,6 +90,8 @@ but an analysis failed (fit.json: analysis_errors).
 
 #: The exit status of a run that wrote the fit but not every analysis of it.
 PARTIAL = 4
+#: The meter of the figures' thread: its time is said in one line when it ends.
+_QUIET = QuietProgressMeter()
 
 
 def add_parser(sub) -> None:
@@ -123,27 +127,36 @@ def run(args) -> int:
     meter = False if args.quiet else timed
     # The figures of the fit, once written before the profiles (they stay in --out).
     drawn: list[str] = []
+    background = _Background()
 
     def fit_first(result) -> None:
         # The fit and its statistics, written before the profiles: a run stopped during
-        # them keeps these files, and the final write replaces them. fit.json alone
-        # first (the figures take seconds), then with the figures and fit.html.
+        # them keeps these files, and the final write replaces them. fit.json at once,
+        # then the figures and fit.html in a thread while the profiles run (matplotlib
+        # holds the interpreter while it draws; the profiles' solves run outside it).
         _write(args, output, timed, drawn, result, figures=False)
-        errors, files, _ = _write(args, output, timed, drawn, result)
-        if "plots" not in errors:
-            drawn.extend(files)
         timed.message(
-            f"the fit is written to {output.path}/ (fit.json, fit.html); the profiles of "
-            f"{', '.join(result.profiles_pending)} follow, then those files are rewritten "
-            "with them"
+            f"the fit is written to {output.path}/fit.json; its figures and fit.html are "
+            f"drawn while the profiles of {', '.join(result.profiles_pending)} run, then "
+            "those files are rewritten with them"
         )
+        background.start(lambda: _write(args, output, _TimedMeter(_QUIET), [], result), timed)
 
     try:  # calibrate validates everything (data files, keys, bounds) before compiling
         result = calibrate(study.references, progress=meter, on_fit=fit_first, **study.options)
     except ConfigError as e:
         raise ConfigError(f"{args.study}: {e}") from None
+    finally:
+        written_first = background.join()
+    failed = {}
+    if written_first is not None:
+        errors, files, _ = written_first
+        if "plots" not in errors:
+            drawn.extend(files)
+    elif background.reason is not None:
+        failed["on_fit"] = background.reason
     # From here on the fit is written whatever fails: each step after it is isolated.
-    posterior, failed = None, {}
+    posterior = None
     if args.posterior:
         posterior = _isolated(failed, "posterior", lambda: _posterior(study, result, meter))
     errors, files, page = _write(args, output, timed, drawn, result, posterior, failed)
@@ -302,6 +315,40 @@ class _TimedMeter(AbstractProgressMeter):
 
     def message(self, text):
         self.meter.message(text)
+
+
+class _Background:
+    """The fit's figures and ``fit.html``, written in a thread while the profiles run
+    (`start`); `join` waits for them and returns what ``_write`` returned, or None with
+    ``reason`` set if it raised. Its time is said on the meter as its own line, outside
+    the phases that add up to the command's time (it overlaps the profiles)."""
+
+    def __init__(self):
+        self.thread, self.value, self.reason = None, None, None
+
+    def start(self, fn, timed: "_TimedMeter") -> None:
+        def work():
+            began = time.perf_counter()
+            try:
+                self.value = fn()
+            except Exception as e:  # noqa: BLE001 (reported by join's caller, not fatal)
+                from .._calibrate._calibrate import failure_reason
+
+                self.reason = failure_reason(e)
+                return
+            timed.message(
+                f"the fit's figures and fit.html are written ({time.perf_counter() - began:.1f} s, "
+                "while the profiles ran)"
+            )
+
+        # Not a daemon: a run interrupted during the profiles still finishes these files.
+        self.thread = threading.Thread(target=work, name="mole_jax-fit-figures")
+        self.thread.start()
+
+    def join(self):
+        if self.thread is not None:
+            self.thread.join()
+        return self.value
 
 
 def _isolated(errors: dict, name: str, fn):

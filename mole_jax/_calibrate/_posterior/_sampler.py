@@ -113,12 +113,31 @@ def _expand(flag, like):
 
 @eqx.filter_jit(compiler_options=XLA_OPTIONS)
 @eqx.debug.assert_max_traces(max_traces=None)
-def chunk(carry: _Carry, schedule, target: Target, target_accept, max_depth: int):
+def chunk(
+    carry: _Carry, schedule, target: Target, target_accept, max_depth: int, devices: tuple = ()
+):
     """`CHUNK` steps of every chain. ``schedule`` per step: (warmup, slow, window_end,
-    last warmup step) as 0/1 floats. Returns the new carry and the per-step records,
-    ``(chains, steps, ...)``."""
-    nuts = load_blackjax().mcmc.nuts
-    kernel = nuts.build_kernel()
+    last warmup step) as 0/1 floats. ``devices``: split the chains over these (each its
+    own loop, `chain_devices`); empty: every chain on one device. Returns the new carry
+    and the per-step records, ``(chains, steps, ...)``."""
+    arrays, static = eqx.partition(target, eqx.is_array)
+
+    def chains(c: _Carry, schedule, arrays, target_accept):
+        steps = _steps(eqx.combine(arrays, static), target_accept, max_depth)
+        fields = (c.state, c.adapt, c.step_size, c.metric, c.key)
+        out, records = jax.vmap(lambda args: jax.lax.scan(steps, args, schedule))(fields)
+        return _Carry(*out), records
+
+    if devices:
+        mesh = jax.sharding.Mesh(np.array(devices), ("chains",))
+        split, same = jax.sharding.PartitionSpec("chains"), jax.sharding.PartitionSpec()
+        chains = _shard_map(chains, mesh, (split, same, same, same), split)
+    return chains(carry, schedule, arrays, target_accept)
+
+
+def _steps(target: Target, target_accept, max_depth: int):
+    """One chain's NUTS step with the adaptation, as a `jax.lax.scan` body."""
+    kernel = load_blackjax().mcmc.nuts.build_kernel()
     logdensity = guarded(target)
 
     def step(c, flags):
@@ -149,13 +168,37 @@ def chunk(carry: _Carry, schedule, target: Target, target_accept, max_depth: int
         step_size = jnp.where(keep, next_step, step_size)
         return (new, adapt, step_size, metric, key), record
 
-    def chain(args):
-        return jax.lax.scan(step, args, schedule)
+    return step
 
-    out, records = jax.vmap(chain)(
-        (carry.state, carry.adapt, carry.step_size, carry.metric, carry.key)
-    )
-    return _Carry(*out), records
+
+def _shard_map(fn, mesh, in_specs, out_specs):
+    """``fn`` under `jax.shard_map` (each device its own shard, its own loops)."""
+    shard_map = getattr(jax, "shard_map", None)
+    if shard_map is not None:
+        return shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
+    from jax.experimental.shard_map import shard_map  # JAX < 0.7
+
+    return shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_rep=False)
+
+
+def chain_devices(n_chains: int) -> tuple:
+    """The devices the chains are split over: as many of ``jax.devices()`` as divide the
+    chains evenly (`mole_jax.setup` makes one CPU device per core; a device runs its
+    loops on one thread, so one device would run every chain on one core), or none
+    (one device: every chain in one loop) where that is one."""
+    devices = jax.devices()
+    k = max(d for d in range(1, len(devices) + 1) if n_chains % d == 0)
+    return tuple(devices[:k]) if k > 1 else ()
+
+
+def _place(tree, devices: tuple, spec):
+    """``tree``'s arrays on ``devices`` with ``spec`` (none: left where they are)."""
+    if not devices:
+        return tree
+    mesh = jax.sharding.Mesh(np.array(devices), ("chains",))
+    sharding = jax.sharding.NamedSharding(mesh, spec)
+    arrays, static = eqx.partition(tree, eqx.is_array)
+    return eqx.combine(jax.device_put(arrays, sharding), static)
 
 
 def warmup_schedule(warmup: int) -> np.ndarray:
@@ -221,17 +264,26 @@ def run_chains(
         with meter.phase(
             f"compiling the posterior's log density and NUTS ({n_chains} chains, {what})"
         ):
-            carry, good = init_chains(jnp.asarray(z0), jnp.asarray(0.5), keys, target)
-            carry, record = chunk(carry, jnp.asarray(flags[:CHUNK]), target, accept, depth)
+            # The step size of the positions' dtype: a weak-typed one gave the first
+            # carry other types than the chunks return, and the second chunk compiled anew.
+            step = jnp.asarray(0.5, z0.dtype)
+            carry, good = init_chains(jnp.asarray(z0), step, keys, target)
+            devices = chain_devices(n_chains)
+            split, same = jax.sharding.PartitionSpec("chains"), jax.sharding.PartitionSpec()
+            carry = _place(carry, devices, split)
+            target, accept = _place((target, accept), devices, same)
+            carry, record = chunk(
+                carry, _place(jnp.asarray(flags[:CHUNK]), devices, same), target, accept,
+                depth, devices,
+            )  # fmt: skip
             jax.block_until_ready(record)
         times.append(time.perf_counter() - t0)
         records.append(record)
         meter.init(f"NUTS: {n_warm} warmup + {n_draws} draws per chain", total=total, unit="steps")
         for k in range(1, n_chunks):
             t0 = time.perf_counter()
-            carry, record = chunk(
-                carry, jnp.asarray(flags[k * CHUNK : (k + 1) * CHUNK]), target, accept, depth
-            )
+            schedule = _place(jnp.asarray(flags[k * CHUNK : (k + 1) * CHUNK]), devices, same)
+            carry, record = chunk(carry, schedule, target, accept, depth, devices)
             jax.block_until_ready(record)
             times.append(time.perf_counter() - t0)
             records.append(record)
