@@ -273,21 +273,29 @@ def test_new_sampler_values_do_not_recompile(problem, optimum):
     assert counts[1] == counts[0], counts
 
 
-def test_chains_split_over_devices_equal_the_chains_on_one_device(
+def test_chains_run_in_groups_equal_the_chains_in_one_batch(
     problem, optimum, posterior, monkeypatch
 ):
-    # The suite's setup makes one CPU device per core: the fixture's 4 chains ran split
-    # over them (each device its own loops), here all on one. Each chain's arithmetic is
-    # its own either way, so the draws are the same, to rounding: XLA vectorises a batch
-    # of 2 chains otherwise than one of 4 (measured: 3 of 800 draws differ, by 1.3e-12).
-    devices = _posterior._sampler.chain_devices(CHAINS)
-    if not devices:
-        pytest.skip("one CPU device: the chains are never split")
-    assert len(devices) >= 2 and CHAINS % len(devices) == 0
-    monkeypatch.setattr(_posterior._sampler, "chain_devices", lambda n: ())
+    # On more than one core the fixture's 4 chains ran as groups, each group's batch in a
+    # thread of its own (`_sampler.chain_groups`); here all in one batch. Each chain's
+    # arithmetic is its own either way, so the draws are the same, to rounding: XLA
+    # vectorises a batch of 2 chains otherwise than one of 4 (measured: 3 of 800 draws
+    # differ, by 1.3e-12).
+    groups = _posterior._sampler.chain_groups(CHAINS)
+    if groups == 1:
+        pytest.skip("one usable core: the chains run in one batch")
+    assert CHAINS % groups == 0
+    monkeypatch.setattr(_posterior._sampler, "chain_groups", lambda n: 1)
     sampler = mj.NUTS(chains=CHAINS, warmup=WARMUP, draws=DRAWS, seed=1)
     one = mj.sample_posterior(problem, optimum[0], sampler, progress=False)
     np.testing.assert_allclose(one.samples, posterior.samples, rtol=1e-9, atol=0)
+
+
+def test_chain_groups_divide_the_chains(monkeypatch):
+    monkeypatch.setattr(_posterior._sampler, "usable_cores", lambda: 2)
+    assert [_posterior._sampler.chain_groups(n) for n in (1, 2, 3, 4, 5)] == [1, 2, 1, 2, 1]
+    monkeypatch.setattr(_posterior._sampler, "usable_cores", lambda: 8)
+    assert [_posterior._sampler.chain_groups(n) for n in (4, 6, 9, 16)] == [4, 6, 3, 8]
 
 
 def test_a_run_traces_its_chunk_of_steps_once(problem, optimum):

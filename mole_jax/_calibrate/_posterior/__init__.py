@@ -44,17 +44,18 @@ first step. Each chain starts at ``z ~ N(0, I)`` (a draw of that approximation; 
 whose run fails falls back to ``p_start``), then runs Stan's windowed warmup (dual
 averaging of the step size to ``target_accept``, a diagonal metric in ``z`` from the slow
 windows) and ``draws`` NUTS draws (`NUTS`). The chains run vmapped (every chain's
-gradient of a step in one batched solve), split over as many CPU devices as divide their
-number (`_sampler.chain_devices`: `mole_jax.setup` makes one device per core, and a
-device runs its loops on one thread), each device its own loops (`jax.shard_map`), in
-chunks of `CHUNK` steps of one compiled function (parameters and data as arrays: new
-values, starts, seeds, noise, target acceptance or step counts do not recompile; a new
-``max_tree_depth`` or number of chains does). The log density's gradient is forward mode
-through the solve (``diffrax.ForwardMode``, one tangent per parameter) for up to
-`_density.FORWARD_MAX` parameters, reverse mode (``diffrax.RecursiveCheckpointAdjoint``)
-above: the same derivative, at the cost that grows with the parameters or the fixed one.
-A failed run (ok flag false, non-finite value or gradient) has log density ``-inf`` and
-gradient 0: NUTS rejects it (as a divergence).
+gradient of a step in one batched solve), in groups, one per usable core
+(`_sampler.chain_groups`: as many as divide the chains), each group's batch in a thread
+of its own (a compiled program runs its loops on one thread, so one batch would use one
+core; the groups share one compiled program), in chunks of `CHUNK` steps of one compiled
+function (parameters and data as arrays: new values, starts, seeds, noise, target
+acceptance or step counts do not recompile; a new ``max_tree_depth`` or number of chains
+does). The log density's gradient is forward mode through the solve
+(``diffrax.ForwardMode``, one tangent per parameter) for up to `_density.FORWARD_MAX`
+parameters, reverse mode (``diffrax.RecursiveCheckpointAdjoint``) above: the same
+derivative, at the cost that grows with the parameters or the fixed one. A failed run (ok
+flag false, non-finite value or gradient) has log density ``-inf`` and gradient 0: NUTS
+rejects it (as a divergence).
 
 Diagnostics (ArviZ): rank-normalised split R-hat, bulk and tail ESS per parameter,
 divergences, mean acceptance rate, the step sizes, how often the tree depth hit its cap.

@@ -1,7 +1,9 @@
-"""The sampler (traced): NUTS with Stan's windowed adaptation, every chain in one vmapped
-batch (`chunk`), and the host loop over its chunks (`run_chains`)."""
+"""The sampler (traced): NUTS with Stan's windowed adaptation, the chains in vmapped
+batches (`chunk`), and the host loop over its chunks (`run_chains`), the batches of a
+chunk in threads at once (`chain_groups`)."""
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -9,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..._devices import usable_cores
 from ..._progress import AbstractProgressMeter
 from ._density import Target, guarded
 from ._options import CHUNK, NUTS, load_blackjax
@@ -113,26 +116,14 @@ def _expand(flag, like):
 
 @eqx.filter_jit(compiler_options=XLA_OPTIONS)
 @eqx.debug.assert_max_traces(max_traces=None)
-def chunk(
-    carry: _Carry, schedule, target: Target, target_accept, max_depth: int, devices: tuple = ()
-):
-    """`CHUNK` steps of every chain. ``schedule`` per step: (warmup, slow, window_end,
-    last warmup step) as 0/1 floats. ``devices``: split the chains over these (each its
-    own loop, `chain_devices`); empty: every chain on one device. Returns the new carry
-    and the per-step records, ``(chains, steps, ...)``."""
-    arrays, static = eqx.partition(target, eqx.is_array)
-
-    def chains(c: _Carry, schedule, arrays, target_accept):
-        steps = _steps(eqx.combine(arrays, static), target_accept, max_depth)
-        fields = (c.state, c.adapt, c.step_size, c.metric, c.key)
-        out, records = jax.vmap(lambda args: jax.lax.scan(steps, args, schedule))(fields)
-        return _Carry(*out), records
-
-    if devices:
-        mesh = jax.sharding.Mesh(np.array(devices), ("chains",))
-        split, same = jax.sharding.PartitionSpec("chains"), jax.sharding.PartitionSpec()
-        chains = _shard_map(chains, mesh, (split, same, same, same), split)
-    return chains(carry, schedule, arrays, target_accept)
+def chunk(carry: _Carry, schedule, target: Target, target_accept, max_depth: int):
+    """`CHUNK` steps of every chain of ``carry``. ``schedule`` per step: (warmup, slow,
+    window_end, last warmup step) as 0/1 floats. Returns the new carry and the per-step
+    records, ``(chains, steps, ...)``."""
+    steps = _steps(target, target_accept, max_depth)
+    fields = (carry.state, carry.adapt, carry.step_size, carry.metric, carry.key)
+    out, records = jax.vmap(lambda args: jax.lax.scan(steps, args, schedule))(fields)
+    return _Carry(*out), records
 
 
 def _steps(target: Target, target_accept, max_depth: int):
@@ -171,34 +162,46 @@ def _steps(target: Target, target_accept, max_depth: int):
     return step
 
 
-def _shard_map(fn, mesh, in_specs, out_specs):
-    """``fn`` under `jax.shard_map` (each device its own shard, its own loops)."""
-    shard_map = getattr(jax, "shard_map", None)
-    if shard_map is not None:
-        return shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
-    from jax.experimental.shard_map import shard_map  # JAX < 0.7
-
-    return shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_rep=False)
-
-
-def chain_devices(n_chains: int) -> tuple:
-    """The devices the chains are split over: as many of ``jax.devices()`` as divide the
-    chains evenly (`mole_jax.setup` makes one CPU device per core; a device runs its
-    loops on one thread, so one device would run every chain on one core), or none
-    (one device: every chain in one loop) where that is one."""
-    devices = jax.devices()
-    k = max(d for d in range(1, len(devices) + 1) if n_chains % d == 0)
-    return tuple(devices[:k]) if k > 1 else ()
+def chain_groups(n_chains: int) -> int:
+    """Into how many groups the chains are split, each group a batch run by its own
+    thread: as many as there are usable cores, or fewer so that they divide the chains
+    evenly. A compiled program runs its loops on one thread, so one batch of every chain
+    would use one core; the groups' batches run at once, outside Python's lock, through
+    one compiled program (a group's size is its structure)."""
+    cores = usable_cores()
+    return max(k for k in range(1, min(cores, n_chains) + 1) if n_chains % k == 0)
 
 
-def _place(tree, devices: tuple, spec):
-    """``tree``'s arrays on ``devices`` with ``spec`` (none: left where they are)."""
-    if not devices:
-        return tree
-    mesh = jax.sharding.Mesh(np.array(devices), ("chains",))
-    sharding = jax.sharding.NamedSharding(mesh, spec)
-    arrays, static = eqx.partition(tree, eqx.is_array)
-    return eqx.combine(jax.device_put(arrays, sharding), static)
+def _run_groups(carries: list, schedule, target, accept, depth) -> tuple[list, dict]:
+    """`chunk` of each group's carry, the groups in threads at once; returns the new
+    carries and the records of every chain, the groups in order along the first axis."""
+    if len(carries) == 1:
+        carry, record = chunk(carries[0], schedule, target, accept, depth)
+        return [carry], jax.block_until_ready(record)
+
+    def run(c):
+        # JAX's dtype-promotion setting is per thread, and part of the compiled
+        # program's key: the group's thread takes the caller's (blackjax's "standard").
+        with jax.numpy_dtype_promotion("standard"):
+            return jax.block_until_ready(chunk(c, schedule, target, accept, depth))
+
+    with ThreadPoolExecutor(len(carries), thread_name_prefix="mole_jax-chains") as pool:
+        done = list(pool.map(run, carries))
+    records = jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
+                           *[r for _, r in done])  # fmt: skip
+    return [c for c, _ in done], records
+
+
+def _split(carry: _Carry, groups: int) -> list:
+    """``carry``'s chains as ``groups`` carries of equal size, in order."""
+    size = carry.step_size.shape[0] // groups
+    return [jax.tree.map(lambda x, k=k: x[k * size : (k + 1) * size], carry) for k in range(groups)]
+
+
+def _join(carries: list) -> _Carry:
+    return carries[0] if len(carries) == 1 else jax.tree.map(
+        lambda *xs: jnp.concatenate(xs), *carries
+    )  # fmt: skip
 
 
 def warmup_schedule(warmup: int) -> np.ndarray:
@@ -268,30 +271,26 @@ def run_chains(
             # carry other types than the chunks return, and the second chunk compiled anew.
             step = jnp.asarray(0.5, z0.dtype)
             carry, good = init_chains(jnp.asarray(z0), step, keys, target)
-            devices = chain_devices(n_chains)
-            split, same = jax.sharding.PartitionSpec("chains"), jax.sharding.PartitionSpec()
-            carry = _place(carry, devices, split)
-            target, accept = _place((target, accept), devices, same)
-            carry, record = chunk(
-                carry, _place(jnp.asarray(flags[:CHUNK]), devices, same), target, accept,
-                depth, devices,
-            )  # fmt: skip
-            jax.block_until_ready(record)
+            # One compile for every group (ahead of time, so that the groups' threads
+            # find it rather than each compiling it at once).
+            carries = _split(carry, chain_groups(n_chains))
+            first = jnp.asarray(flags[:CHUNK])
+            chunk.lower(carries[0], first, target, accept, depth).compile()
+            carries, record = _run_groups(carries, first, target, accept, depth)
         times.append(time.perf_counter() - t0)
         records.append(record)
         meter.init(f"NUTS: {n_warm} warmup + {n_draws} draws per chain", total=total, unit="steps")
         for k in range(1, n_chunks):
             t0 = time.perf_counter()
-            schedule = _place(jnp.asarray(flags[k * CHUNK : (k + 1) * CHUNK]), devices, same)
-            carry, record = chunk(carry, schedule, target, accept, depth, devices)
-            jax.block_until_ready(record)
+            schedule = jnp.asarray(flags[k * CHUNK : (k + 1) * CHUNK])
+            carries, record = _run_groups(carries, schedule, target, accept, depth)
             times.append(time.perf_counter() - t0)
             records.append(record)
             div = int(np.sum(np.asarray(record["diverging"])[-max(0, (k + 1) * CHUNK - n_warm) :]))
             meter.step(
                 min((k + 1) * CHUNK, total),
-                f"step size {float(np.median(np.asarray(carry.step_size))):.3g}, "
+                f"step size {float(np.median(np.asarray(_join(carries).step_size))):.3g}, "
                 f"divergences in this chunk {div}",
             )
         meter.close()
-    return Chains(carry, good, records, times)
+    return Chains(_join(carries), good, records, times)
