@@ -42,7 +42,8 @@ name = "push"
 """
 
 
-def test_run_killed_during_the_profiles_keeps_the_fit(tmp_path):
+def _run_study(tmp_path):
+    """The study's run, data and file in ``tmp_path``; returns the output folder."""
     (tmp_path / "run.toml").write_text(open_loop_run_toml(max_steps=200))
     run = mj.load_run(str(tmp_path / "run.toml"))
     ts = np.linspace(0.0, run.duration, 21)[1:]
@@ -51,36 +52,55 @@ def test_run_killed_during_the_profiles_keeps_the_fit(tmp_path):
     np.savetxt(tmp_path / "push.csv", np.stack([ts, noisy], axis=1), delimiter=",",
                header="t,x", comments="")  # fmt: skip
     (tmp_path / "study.toml").write_text(_STUDY)
-    out = tmp_path / "out"
-    cmd = [sys.executable, "-c", "import sys; from mole_jax.cli import main; sys.exit(main())",
-           "calibrate", str(tmp_path / "study.toml"), "--out", str(out)]  # fmt: skip
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    seen, first = [], None
+    return tmp_path / "out"
+
+
+def _command(tmp_path, out) -> list[str]:
+    return [sys.executable, "-c", "import sys; from mole_jax.cli import main; sys.exit(main())",
+            "calibrate", str(tmp_path / "study.toml"), "--out", str(out)]  # fmt: skip
+
+
+def test_run_killed_during_the_profiles_keeps_the_fit(tmp_path):
+    out = _run_study(tmp_path)
+    proc = subprocess.Popen(
+        _command(tmp_path, out), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
+    )
+    seen = []
     try:
         for line in proc.stderr:
             seen.append(line)
             if "the fit is written to" in line:
-                # fit.json is there before the line says so (the figures come later).
-                first = json.loads((out / "fit.json").read_text())
-            if "the fit's figures and fit.html are written" in line:
-                # Killed at once: in the profiles, which run while the figures are drawn.
+                # Killed at once: fit.json is there before the line says so; the profiles
+                # and the figures' drawing follow, and nothing is written again before
+                # both are done.
                 os.kill(proc.pid, signal.SIGKILL)
                 break
     finally:
         proc.kill()
         proc.wait()
     assert proc.returncode == -signal.SIGKILL, "".join(seen)
-    assert first is not None and first["profiles_pending"] == ["damping.ctheta"], "".join(seen)
-    assert any("the profiles of damping.ctheta run" in line for line in seen), "".join(seen)
+    assert "the profiles of damping.ctheta run" in seen[-1], "".join(seen)
     doc = json.loads((out / "fit.json").read_text())
     assert set(doc["parameters"]) == {"damping.cx", "damping.ctheta"}
     assert abs(doc["parameters"]["damping.cx"] - 10.0) < 1.0, doc["parameters"]
     assert doc["std_error"]["damping.cx"] is not None
     assert doc["profiles"] == [] and doc["profiles_pending"] == ["damping.ctheta"]
     assert set(doc["phase_wall_s"]) == {"fit", "statistics"}
-    assert (out / "fit.html").is_file() and (out / "fit_push.png").is_file()
-    assert "profiles of <code>damping.ctheta</code> are still" in (out / "fit.html").read_text()
     assert not (out / "profiles.png").exists()
+
+
+def test_the_fit_s_figures_are_drawn_while_the_profiles_run(tmp_path):
+    # Not killed: the figures and fit.html of the fit are drawn in a thread beside the
+    # profiles, each phase of the console's accounting is a line, and the files at the
+    # end are those of the whole run.
+    out = _run_study(tmp_path)
+    proc = subprocess.run(_command(tmp_path, out), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "the fit's figures and fit.html are written" in proc.stderr
+    doc = json.loads((out / "fit.json").read_text())
+    assert doc["profiles_pending"] == [] and doc["profiles"][0]["parameter"] == "damping.ctheta"
+    assert (out / "profiles.png").is_file() and (out / "fit_push.png").is_file()
+    assert "are still" not in (out / "fit.html").read_text()
 
 
 def test_profile_start_keeps_a_parameter_near_its_bound_there():

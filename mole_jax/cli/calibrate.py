@@ -147,7 +147,7 @@ def run(args) -> int:
     except ConfigError as e:
         raise ConfigError(f"{args.study}: {e}") from None
     finally:
-        written_first = background.join()
+        written_first = background.join(timed)
     failed = {}
     if written_first is not None:
         errors, files, _ = written_first
@@ -345,8 +345,13 @@ class _Background:
         self.thread = threading.Thread(target=work, name="mole_jax-fit-figures")
         self.thread.start()
 
-    def join(self):
-        if self.thread is not None:
+    def join(self, timed: "_TimedMeter"):
+        """Wait for the thread; a wait is a phase of its own on ``timed`` (the profiles
+        ended before the drawing did)."""
+        if self.thread is not None and self.thread.is_alive():
+            with timed.phase("waiting for the fit's figures and fit.html"):
+                self.thread.join()
+        elif self.thread is not None:
             self.thread.join()
         return self.value
 
