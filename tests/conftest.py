@@ -43,11 +43,27 @@ def shared_reference_dir():
     return found
 
 
+#: The modules that take longest with an empty compilation cache, longest first (each
+#: module's wall time in a cold run, measured per test by its start times; order only
+#: matters roughly). They are collected first: ``--dist loadscope`` hands the workers
+#: whole modules in collection order, so a long module collected last would leave the
+#: other worker idle while it runs (longest-first scheduling).
+LONGEST_FIRST = (
+    "test_gradient_matrix.py", "test_analytic.py", "test_rosenbrock.py", "test_distributed.py",
+    "test_benchmarks_smoke.py", "test_design.py", "test_posterior.py", "test_gradients.py",
+    "test_sweep.py", "test_calibrate.py", "test_testset.py", "test_cache.py", "test_adjoint.py",
+    "test_program.py", "test_lm.py",
+)  # fmt: skip
+
+
 def pytest_collection_modifyitems(config, items):
     """The quick tier (``-m "not slow"``) leaves out what compiles or runs long: a module
     marks its tests ``slow`` (``pytestmark``, or one by one), or names the fixtures that do
-    in ``SLOW_FIXTURES``, and every test using one of them is marked here."""
+    in ``SLOW_FIXTURES``, and every test using one of them is marked here. The modules of
+    `LONGEST_FIRST` are moved to the front, in that order (each module's own order kept)."""
     for item in items:
         slow = getattr(item.module, "SLOW_FIXTURES", ())
         if set(slow) & set(item.fixturenames):
             item.add_marker(pytest.mark.slow)
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
