@@ -5,14 +5,19 @@ squared distance from a reference trajectory (a solve at rtol 1e-10 with Table 2
 damping and gains), as a function of nine parameters (``C_x, C_y, C_theta``, ``K_P``,
 ``K_D``) 5-20 % off the truth. For each adjoint (``checkpoint``:
 ``diffrax.RecursiveCheckpointAdjoint``, ``forward``: ``diffrax.ForwardMode`` with
-``jax.jacfwd``, ``interpolated``: `mole_jax.InterpolatedAdjoint`) and each ``rtol``
+``jax.jacfwd``, ``interpolated``: `mole_jax.InterpolatedAdjoint`, ``sensitivity``:
+`mole_jax.SensitivityAdjoint`; a ``-loop`` suffix: the same with
+``Rodas4P2(stage_loop=True)``, whose programs are smaller) and each ``rtol``
 (``atol = 1e-3 rtol``): the forward loss's and the gradient's compile times and median
-wall times (``--repeats`` calls after a warm-up, ``block_until_ready``), their ratio, and
+wall times (``--repeats`` rounds after a warm-up, each round one call of every program
+of that ``rtol`` in turn, ``block_until_ready``; no persistent compilation cache, so
+every compile is measured), their ratio, and
 the gradient's error against central differences of solves at rtol 1e-10 (relative step
 1e-5): the largest error of ``p_i dL/dp_i`` over the nine parameters, relative to the
 largest ``|p_i dL/dp_i|``.
 
     python benchmarks/adjoint.py [--rtols 1e-4,1e-6,1e-8] [--repeats 7]
+        [--adjoints checkpoint,forward,interpolated,sensitivity,sensitivity-loop]
 """
 
 import argparse
@@ -35,24 +40,32 @@ ADJOINTS = {
     "checkpoint": diffrax.RecursiveCheckpointAdjoint,
     "forward": diffrax.ForwardMode,
     "interpolated": mole_jax.InterpolatedAdjoint,
+    "sensitivity": mole_jax.SensitivityAdjoint,
 }
 
 
-def _median(fn, repeats):
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def _round_robin(fns, repeats):
+    """Median wall time of each of ``fns`` after a warm-up, the calls taken in turn
+    (one of each per round), so that a change in the machine's load falls on all alike."""
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def main(argv=None) -> int:
-    mole_jax.setup()  # the compilation cache and CPU devices, as the command line has them
+    # The command line's CPU devices, without its compilation cache (compiles are measured).
+    mole_jax.setup(cache=None)
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rtols", default="1e-4,1e-6,1e-8")
-    parser.add_argument("--adjoints", default=",".join(ADJOINTS))
+    parser.add_argument(
+        "--adjoints", default="checkpoint,forward,interpolated,sensitivity,sensitivity-loop"
+    )
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--out", type=pathlib.Path, default=HERE / "results" / "adjoint.json")
     args = parser.parse_args(argv)
@@ -85,26 +98,31 @@ def main(argv=None) -> int:
 
     rows = []
     for rtol in (float(r) for r in args.rtols.split(",")):
+        calls, row_of = {}, {}
         for name in args.adjoints.split(","):
-            config = mole_jax.SolverConfig(rtol=rtol, atol=rtol * 1e-3, adjoint=ADJOINTS[name]())
+            adjoint, _, loop = name.partition("-")
+            solver = mole_jax.Rodas4P2(stage_loop=bool(loop))
+            config = mole_jax.SolverConfig(
+                solver=solver, rtol=rtol, atol=rtol * 1e-3, adjoint=ADJOINTS[adjoint]()
+            )
             loss = loss_with(config)
-            grad = jax.jacfwd(loss) if name == "forward" else jax.grad(loss)
-            row = {"rtol": rtol, "adjoint": name}
+            grad = jax.jacfwd(loss) if adjoint == "forward" else jax.grad(loss)
+            row = row_of[name] = {"rtol": rtol, "adjoint": name}
             for label, fn in (("forward", loss), ("gradient", grad)):
                 start = time.perf_counter()
                 compiled = jax.jit(fn).lower(p0).compile()
                 row[f"{label}_compile_s"] = time.perf_counter() - start
-                row[f"{label}_s"] = _median(
-                    lambda c=compiled: jax.block_until_ready(c(p0)), args.repeats
-                )
-                if label == "gradient":
-                    g = np.asarray(compiled(p0))
-            row["ratio"] = row["gradient_s"] / row["forward_s"]
+                calls[name, label] = lambda c=compiled: jax.block_until_ready(c(p0))
+            g = np.asarray(compiled(p0))
             scaled = g * np.asarray(p0)
             row["error_vs_fd"] = float(
                 np.max(np.abs(scaled - scaled_fd)) / np.max(np.abs(scaled_fd))
             )
             row["gradient_finite"] = bool(np.all(np.isfinite(g)))
+        for (name, label), median in _round_robin(calls, args.repeats).items():
+            row_of[name][f"{label}_s"] = median
+        for name, row in row_of.items():
+            row["ratio"] = row["gradient_s"] / row["forward_s"]
             rows.append(row)
             print(
                 f"rtol {rtol:g} {name}: forward {row['forward_s'] * 1e3:.2f} ms, gradient "

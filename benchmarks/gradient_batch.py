@@ -4,13 +4,14 @@ The loss is benchmarks/RESULTS.md section 3's: the Table 2 tracking run, the sum
 saved times of the squared distance from a reference trajectory (the truth), as a function
 of nine parameters (``C_x, C_y, C_theta``, ``K_P``, ``K_D``), perturbed member by member.
 For each batch size: runs/s of the vmapped forward loss, of its reverse-mode gradient
-(``RecursiveCheckpointAdjoint``; ``vmap_grad_interpolated``: `mole_jax.InterpolatedAdjoint`)
+(``RecursiveCheckpointAdjoint``; ``vmap_grad_interpolated``: `mole_jax.InterpolatedAdjoint`;
+``vmap_grad_sensitivity``: `mole_jax.SensitivityAdjoint`)
 and of its forward-mode Jacobian (``ForwardMode``), each
 the median of ``--repeats`` calls after one warm-up, with ``block_until_ready``; the
 compile times; and how many members' gradients are finite (all must be).
 
     python benchmarks/gradient_batch.py [--sizes 64,256] [--rtol 1e-4] [--repeats 3]
-        [--programs forward,vmap_grad,vmap_jacfwd,vmap_grad_interpolated]
+        [--programs forward,vmap_grad,vmap_jacfwd,vmap_grad_interpolated,vmap_grad_sensitivity]
 """
 
 import argparse
@@ -36,7 +37,8 @@ def main(argv=None) -> int:
     parser.add_argument("--rtol", type=float, default=1e-4)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument(
-        "--programs", default="forward,vmap_grad,vmap_jacfwd,vmap_grad_interpolated"
+        "--programs",
+        default="forward,vmap_grad,vmap_jacfwd,vmap_grad_interpolated,vmap_grad_sensitivity",
     )
     parser.add_argument(
         "--out", type=pathlib.Path, default=HERE / "results" / "gradient_batch.json"
@@ -63,11 +65,13 @@ def main(argv=None) -> int:
     reverse = loss_with(diffrax.RecursiveCheckpointAdjoint())
     forward_mode = loss_with(diffrax.ForwardMode())
     interpolated = loss_with(mole_jax.InterpolatedAdjoint())
+    sensitivity = loss_with(mole_jax.SensitivityAdjoint())
     programs = {
         "forward": jax.vmap(reverse),
         "vmap_grad": jax.vmap(jax.grad(reverse)),
         "vmap_jacfwd": jax.vmap(jax.jacfwd(forward_mode)),
         "vmap_grad_interpolated": jax.vmap(jax.grad(interpolated)),
+        "vmap_grad_sensitivity": jax.vmap(jax.grad(sensitivity)),
     }
     chosen = args.programs.split(",")
     programs = {k: v for k, v in programs.items() if k in chosen}

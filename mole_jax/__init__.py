@@ -110,6 +110,7 @@ from ._rosenbrock import (  # noqa: E402
     Ros3,
     SecondOrderBlocks,
 )
+from ._sensitivity import SensitivityAdjoint  # noqa: E402
 from ._simulate import (  # noqa: E402
     DEFAULT_MAX_STEPS,
     SimulationError,
@@ -162,6 +163,7 @@ __all__ = [
     "GRAVITY",
     "gravity_value",
     "InterpolatedAdjoint",
+    "SensitivityAdjoint",
     "LayeredProfile",
     "LBFGS",
     "LevenbergMarquardt",

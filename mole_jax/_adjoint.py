@@ -104,15 +104,6 @@ class InterpolatedAdjoint(eqx.Module):
     """
 
 
-#: Adjoints selectable by ``solver.adjoint``: reverse mode through the steps (the
-#: default), forward mode (``jax.jacfwd``), and `InterpolatedAdjoint`.
-ADJOINTS = {
-    "checkpoint": diffrax.RecursiveCheckpointAdjoint,
-    "forward": diffrax.ForwardMode,
-    "interpolated": InterpolatedAdjoint,
-}
-
-
 def _field_of(field, static, invalid, t_last):
     """``f(t, y, params)``, ``params`` the prepared model's float arrays (a pytree)."""
 
@@ -200,8 +191,11 @@ def _core_bwd(residuals, grad_obj, perturbed, diff, field, args, nondiff):
     )
     g_theta, g_y0, g_ts, g_jumps = (jnp.where(ok, g, jnp.nan) for g in grads)
     g_theta = ravel_pytree(theta)[1](g_theta)
-    out = (g_theta, g_y0, g_ts, g_jumps)
-    return tuple(g if p else None for g, p in zip(out, _any(perturbed), strict=True))
+    # The parameters' cotangent is a tree (None where a leaf is not perturbed), even when
+    # none is: equinox expects the structure of the inexact arrays of the input.
+    rest = (g_y0, g_ts, g_jumps)
+    flags = _any(perturbed)[1:]
+    return (g_theta, *(g if p else None for g, p in zip(rest, flags, strict=True)))
 
 
 def _any(perturbed):

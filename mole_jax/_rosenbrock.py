@@ -63,7 +63,7 @@ its speed.
 
 import abc
 from collections.abc import Callable
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -286,6 +286,36 @@ class SecondOrderBlocks(AbstractLinearSolve):
         return jnp.concatenate([u_q, u_v, u_m, u_e])
 
 
+class Linearisation(NamedTuple):
+    """A Rosenbrock step's linearisation at ``(t0, y0)``: ``f0``, the linear map
+    ``f_lin(dt, dy)``, the factors of ``W = c I - J``, ``c = 1/(h gamma)``, the step ``h``
+    (a tiny positive one for an empty step) and whether the step was empty."""
+
+    f0: jax.Array
+    f_lin: Callable
+    factors: object
+    c: jax.Array
+    h: jax.Array
+    empty: jax.Array
+
+
+class StepParts(NamedTuple):
+    """What `AbstractRosenbrock.step_parts` returns: the step's result (``y1``, the error
+    estimate, the dense output's data) and its linearisation at ``(t0, y0)`` (``f0``, the
+    linear map ``f_lin(dt, dy)``), the factors of ``W = c I - J``, ``c = 1/(h gamma)``,
+    the step ``h`` (a tiny positive one for an empty step) and whether it was empty."""
+
+    y1: jax.Array
+    y_error: jax.Array
+    dense_info: dict
+    f0: jax.Array
+    f_lin: Callable
+    factors: object
+    c: jax.Array
+    h: jax.Array
+    empty: jax.Array
+
+
 class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     """A Rosenbrock method for a ``diffrax.ODETerm`` on a 1-D array state.
 
@@ -337,31 +367,18 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
+        parts = self.step_parts(lambda t, y: terms.vf(t, y, args), t0, t1, y0)
+        return parts.y1, parts.y_error, parts.dense_info, None, diffrax.RESULTS.successful
+
+    def step_parts(self, f, t0, t1, y0) -> "StepParts":
+        """One step of ``dy/dt = f(t, y)`` from ``t0`` to ``t1``, with what it computed
+        on the way (its linearisation and factorisation, for `mole_jax._sensitivity`)."""
         tab = self.tableau
-        n = y0.shape[0]
-        # An empty step (t1 == t0: a finished member of a vmapped batch, see `_unit_time`)
-        # is taken with a tiny positive h instead: its stages then sit next to y0, where
-        # everything is finite, so the discarded result's gradient is 0, not NaN. Its
-        # result is y0 (and a zero error), as the empty step's is.
-        empty = t1 == t0
+        lin = self.linearise(f, t0, t1, y0)
+        f0, f_lin, factors, c, h, empty = lin
         t0 = jnp.asarray(t0, y0.dtype)
-        tiny = jnp.sqrt(jnp.finfo(y0.dtype).eps) * jnp.maximum(jnp.abs(t0), 1.0)
-        h = jnp.where(empty, tiny, t1 - t0)
-        t1 = jnp.where(empty, t0 + tiny, t1)
-
-        def f(t, y):
-            return terms.vf(t, y, args)
-
-        # One linearisation in (t, y), pushed along the needed columns of df/dy (the
-        # t-tangent left unbatched, so what depends on t alone, the plan, is not
-        # differentiated k times) and once along t for df/dt.
-        k = self.linear_solve.columns(n)
-        f0, f_lin = jax.linearize(f, t0, y0)
-        zero_t = jnp.zeros((), y0.dtype)
-        dfdy = jax.vmap(lambda v: f_lin(zero_t, v), out_axes=1)(jnp.eye(k, n, dtype=y0.dtype))
+        t1 = jnp.where(empty, t0 + h, t1)
         dfdt = f_lin(jnp.ones((), y0.dtype), jnp.zeros_like(y0))
-        c = 1 / (h * float(tab.gamma[0]))
-        factors = self.linear_solve.factor(dfdy, c)
         stages = _stages_loop if self.stage_loop else _stages_unrolled
         us = stages(tab, self.linear_solve, factors, f, f_lin, f0, dfdt, t0, y0, h, c)
         y1 = _combine(tab.m, us, y0)
@@ -374,7 +391,28 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             dense_info = dict(y0=y0, y1=y1, q=q)
         y1 = jnp.where(empty, y0, y1)
         y_error = jnp.where(empty, 0.0, y_error)
-        return y1, y_error, dense_info, None, diffrax.RESULTS.successful
+        return StepParts(y1, y_error, dense_info, *lin)
+
+    def linearise(self, f, t0, t1, y0) -> "Linearisation":
+        """The step's linearisation of ``f`` at ``(t0, y0)`` and factorisation of ``W``."""
+        n = y0.shape[0]
+        # An empty step (t1 == t0: a finished member of a vmapped batch, see `_unit_time`)
+        # is taken with a tiny positive h instead: its stages then sit next to y0, where
+        # everything is finite, so the discarded result's gradient is 0, not NaN. Its
+        # result is y0 (and a zero error), as the empty step's is.
+        empty = t1 == t0
+        t0 = jnp.asarray(t0, y0.dtype)
+        tiny = jnp.sqrt(jnp.finfo(y0.dtype).eps) * jnp.maximum(jnp.abs(t0), 1.0)
+        h = jnp.where(empty, tiny, t1 - t0)
+        # One linearisation in (t, y), pushed along the needed columns of df/dy (the
+        # t-tangent left unbatched, so what depends on t alone, the plan, is not
+        # differentiated k times) and once along t for df/dt.
+        k = self.linear_solve.columns(n)
+        f0, f_lin = jax.linearize(f, t0, y0)
+        zero_t = jnp.zeros((), y0.dtype)
+        dfdy = jax.vmap(lambda v: f_lin(zero_t, v), out_axes=1)(jnp.eye(k, n, dtype=y0.dtype))
+        c = 1 / (h * float(self.tableau.gamma[0]))
+        return Linearisation(f0, f_lin, self.linear_solve.factor(dfdy, c), c, h, empty)
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
@@ -383,9 +421,9 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 def _combine(coeffs, us, start=None):
     """``start + sum_i coeffs[i] us[i]`` (``start`` 0 if None): over the nonzero
     coefficients of a list of stages, added in turn, or as a product with the stacked
-    stages of `_stages_loop` (a ``(stages, n)`` array)."""
+    stages of `_stages_loop` (a ``(stages, ...)`` array)."""
     if not isinstance(us, list):
-        out = jnp.asarray(np.asarray(coeffs, float), us.dtype) @ us
+        out = jnp.tensordot(jnp.asarray(np.asarray(coeffs, float), us.dtype), us, 1)
         return out if start is None else start + out
     out = jnp.zeros_like(us[0]) if start is None else start
     for coeff, u in zip(coeffs, us, strict=True):
@@ -427,7 +465,7 @@ def _stages_unrolled(tab, linear_solve, factors, f, f_lin, f0, dfdt, t0, y0, h, 
 
 def _stages_loop(tab, linear_solve, factors, f, f_lin, f0, dfdt, t0, y0, h, c):
     """The same stages as a loop (``lax.scan``) whose body holds the vector field once:
-    a ``(stages, n)`` array. Stage ``i`` reads row ``i`` of the tableau's matrices; the
+    a ``(stages,) + y0.shape`` array. Stage ``i`` reads row ``i`` of the tableau's matrices; the
     rows' zeros above the diagonal leave out the stages not yet computed."""
     dtype = y0.dtype
     a, cc = (jnp.asarray(np.asarray(m, float), dtype) for m in (tab.a, tab.c))
@@ -436,11 +474,13 @@ def _stages_loop(tab, linear_solve, factors, f, f_lin, f0, dfdt, t0, y0, h, c):
     def stage(us, i):
         # Stage 0 is f at (t0, y0), which the linearisation gave; a stage that reuses the
         # previous one's f (``new_f``) has the same point, so f is evaluated again there.
-        fi = jax.lax.cond(i == 0, lambda: f0, lambda: f(t0 + alpha[i] * h, y0 + a[i] @ us))
-        rhs = fi + (cc[i] / h) @ us + (h * gamma[i]) * dfdt
+        fi = jax.lax.cond(
+            i == 0, lambda: f0, lambda: f(t0 + alpha[i] * h, y0 + jnp.tensordot(a[i], us, 1))
+        )
+        rhs = fi + jnp.tensordot(cc[i] / h, us, 1) + (h * gamma[i]) * dfdt
         return us.at[i].set(_solve_stage(linear_solve, factors, f_lin, rhs, c)), None
 
-    us, _ = jax.lax.scan(stage, jnp.zeros((tab.stages, y0.shape[0]), dtype), jnp.arange(tab.stages))
+    us, _ = jax.lax.scan(stage, jnp.zeros((tab.stages, *y0.shape), dtype), jnp.arange(tab.stages))
     return us
 
 

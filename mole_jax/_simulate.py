@@ -13,6 +13,7 @@ from ._control import PDTracking
 from ._custom_types import Array, Times
 from ._dynamics import Model
 from ._rosenbrock import AbstractRosenbrock, Rodas4P2
+from ._sensitivity import SensitivityAdjoint, sensitivity_solve
 
 #: Default step budget. Table 2 (5,000 s) takes about a thousand steps with the default
 #: solver; the budget leaves room for stiffer soils and tighter tolerances without
@@ -119,13 +120,25 @@ def is_input_error(code: int) -> bool:
     return 0 <= code - INPUT_ERROR_BASE < len(INPUT_ERRORS)
 
 
+#: Adjoints selectable by ``solver.adjoint`` (docs/gradients.md, "Which adjoint"): reverse
+#: mode through the steps (the default), forward mode (``jax.jacfwd``), the continuous
+#: adjoint, and forward sensitivities behind ``jax.grad``.
+ADJOINTS = {
+    "checkpoint": diffrax.RecursiveCheckpointAdjoint,
+    "forward": diffrax.ForwardMode,
+    "interpolated": InterpolatedAdjoint,
+    "sensitivity": SensitivityAdjoint,
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
     """Numerical settings of a run. Static except for the tolerances.
 
     ``rtol``/``atol`` are passed as data (a new tolerance does not recompile); the
-    solver, step budget and adjoint are structure. ``adjoint`` is a diffrax adjoint or
-    `mole_jax.InterpolatedAdjoint` (docs/gradients.md, "Which adjoint").
+    solver, step budget and adjoint are structure. ``adjoint`` is a diffrax adjoint,
+    `mole_jax.InterpolatedAdjoint` or `mole_jax.SensitivityAdjoint` (docs/gradients.md,
+    "Which adjoint").
 
     The default solver is `Rodas4P2`, a stiffly accurate, L-stable Rosenbrock method of
     order 4 with the model's block-structured linear solve (`SecondOrderBlocks`): the
@@ -142,7 +155,7 @@ class SolverConfig:
     rtol: float = 1e-6
     atol: float = 1e-9
     max_steps: int = DEFAULT_MAX_STEPS
-    adjoint: diffrax.AbstractAdjoint | InterpolatedAdjoint = dataclasses.field(
+    adjoint: diffrax.AbstractAdjoint | InterpolatedAdjoint | SensitivityAdjoint = dataclasses.field(
         default_factory=diffrax.RecursiveCheckpointAdjoint
     )
 
@@ -153,8 +166,9 @@ class SolverConfig:
                 "state by integrating backward, which is unstable on the stiff PD system "
                 "(an eigenvalue near -6e4 1/s); use diffrax.RecursiveCheckpointAdjoint "
                 "(reverse mode, the default), diffrax.ForwardMode (jax.jacfwd, cheaper for "
-                "a few parameters) or mole_jax.InterpolatedAdjoint (the continuous adjoint, "
-                "solved backward on the forward solve's dense output)"
+                "a few parameters), mole_jax.SensitivityAdjoint (jax.grad by forward "
+                "sensitivities, for a few parameters) or mole_jax.InterpolatedAdjoint (the "
+                "continuous adjoint, solved backward on the forward solve's dense output)"
             )
 
 
@@ -183,8 +197,9 @@ def _solve(
     invalid = _input_error(model)
     jumps, inside, t_last = _jumps_and_end(model, ts)
     y0 = model.initial_state()
-    if isinstance(adjoint, InterpolatedAdjoint):
-        ys, (result, *steps) = interpolated_solve(
+    if isinstance(adjoint, InterpolatedAdjoint | SensitivityAdjoint):
+        by = interpolated_solve if isinstance(adjoint, InterpolatedAdjoint) else sensitivity_solve
+        ys, (result, *steps) = by(
             _field, prepared, y0, ts, jumps, inside, invalid, t_last, rtol, atol, solver, max_steps
         )
     else:

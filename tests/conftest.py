@@ -51,6 +51,7 @@ def shared_reference_dir():
 LONGEST_FIRST = (
     "test_gradient_matrix.py", "test_analytic.py", "test_rosenbrock.py", "test_distributed.py",
     "test_benchmarks_smoke.py", "test_design.py", "test_posterior.py", "test_gradients.py",
+    "test_sensitivity.py",
     "test_sweep.py", "test_calibrate.py", "test_testset.py", "test_cache.py", "test_adjoint.py",
     "test_program.py", "test_lm.py",
 )  # fmt: skip

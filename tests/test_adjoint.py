@@ -32,10 +32,10 @@ def _tracking_base():
     return mj.load_run(raw).model
 
 
-def _tracking_loss(base, adjoint, max_steps=8192):
+def _tracking_loss(base, adjoint, max_steps=8192, solver=None):
     """``theta = (log plan.speed, plan.kickoff_depth, log damping.cx)``: the first two move
     the plan's jumps and its end (save times follow the plan's duration), the third is a
-    damping leaf. ``rtol`` is data (``atol = 1e-2 rtol``)."""
+    damping leaf. ``rtol`` is data (``atol = 1e-2 rtol``); ``solver`` None: the default."""
 
     def loss(theta, rtol):
         plan = mj.Plan.dogleg(kickoff_depth=theta[1], radius=10.0, angle_deg=5.0,
@@ -44,6 +44,7 @@ def _tracking_loss(base, adjoint, max_steps=8192):
                             (plan, jnp.exp(theta[2])))  # fmt: skip
         ts = jnp.linspace(0.0, plan.duration, 21)
         extra = {} if adjoint is None else {"adjoint": adjoint}
+        extra |= {} if solver is None else {"solver": solver}
         config = mj.SolverConfig(rtol=rtol, atol=1e-2 * rtol, max_steps=max_steps, **extra)
         out = mj.outputs(model, mj.solve(model, ts, config))
         return (

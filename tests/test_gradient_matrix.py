@@ -15,6 +15,12 @@ grad of a mean over ``vmap``            Rodas4P     PD independent, total memory
 ``vmap(jacfwd)`` (``ForwardMode``)      Tsit5       open loop
 ``vmap(value_and_grad)`` (interpolated  Rodas4P2    PD lateral, constant soil (test_adjoint.py)
 adjoint)
+``vmap(value_and_grad)`` (sensitivity   Rodas4P2    PD lateral, constant soil
+adjoint)                                (loop)      (test_sensitivity.py)
+``vmap(grad)`` (sensitivity adjoint)    Rodas4P2,   open loop (test_sensitivity.py)
+                                        Tsit5,
+                                        Kvaerno5
+``jacrev`` (sensitivity adjoint)        Rodas4P2    open loop (test_sensitivity.py)
 ======================================  ==========  ==========================================
 
 The tracking losses differentiate with respect to ``plan.speed`` (log) and

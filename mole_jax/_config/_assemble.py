@@ -16,11 +16,10 @@ from typing import Any
 import jax
 import numpy as np
 
-from .._adjoint import ADJOINTS
 from .._errors import ConfigError
 from .._outputs import scales
 from .._plan import dls_from_radius
-from .._simulate import SolverConfig, save_times
+from .._simulate import ADJOINTS, SolverConfig, save_times
 from . import _values as check
 from ._build import Structure, build_model
 from ._keys import (

@@ -24,7 +24,6 @@ from typing import Any, Literal
 
 import diffrax
 
-from .._adjoint import ADJOINTS
 from .._control import Actuation, OpenLoop, PDTracking
 from .._dynamics import Damping
 from .._plan import Plan
@@ -39,7 +38,7 @@ from .._regolith import (
 )
 from .._robot import Robot
 from .._rosenbrock import Rodas4P, Rodas4P2, Ros3
-from .._simulate import SolverConfig
+from .._simulate import ADJOINTS, SolverConfig
 
 Kind = Literal["number", "integer", "numbers", "choice", "string", "gravity"]
 
@@ -378,8 +377,9 @@ KEYS: tuple[Key, ...] = (
         choices=tuple(SOLVERS),
         structural=True, not_sweepable="it changes the compiled solver; run one sweep per method"),
     Key("solver.adjoint", "", "how jax.grad differentiates a run: checkpoint (reverse mode "
-        "through the steps), forward (diffrax.ForwardMode, for jax.jacfwd), interpolated (the "
-        "continuous adjoint, docs/gradients.md)", kind="choice", default="checkpoint",
+        "through the steps), forward (diffrax.ForwardMode, for jax.jacfwd), sensitivity "
+        "(forward sensitivities behind jax.grad, cheapest for a few parameters), interpolated "
+        "(the continuous adjoint; docs/gradients.md)", kind="choice", default="checkpoint",
         choices=tuple(ADJOINTS), structural=True,
         not_sweepable="it changes the compiled gradient; sweeps do not differentiate"),
     Key("solver.rtol", "1", "relative tolerance of the adaptive step",
