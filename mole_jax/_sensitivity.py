@@ -41,9 +41,11 @@ as the others. With the jump times an input of the custom VJP, the chain rule th
 
 **Cost and memory.** Per step: ``p`` (plus one per jump) tangents through each stage's
 linearisation and solve; the saved sensitivities hold ``len(ts) x rows x n`` numbers.
-The cost grows with the number of parameters: for a gradient with respect to a whole
-`Model` (dozens of leaves) `diffrax.RecursiveCheckpointAdjoint` is cheaper
-(benchmarks/RESULTS.md, section 3b).
+The cost grows with the number of parameters, not with the number of save times: on
+the Table 2 loss it is cheaper than `diffrax.RecursiveCheckpointAdjoint` for nine
+parameters (benchmarks/RESULTS.md, section 3b) and for the whole `Model` (26 leaves, 39
+rows; docs/gradients.md), not under `vmap` over large batches (RESULTS.md, "Batched
+gradients"). It is `SolverConfig`'s default adjoint.
 
 **Failed runs.** A member whose forward solve failed (or whose inputs failed a check,
 `mole_jax.INPUT_ERRORS`) gets a NaN gradient in every component.

@@ -121,8 +121,8 @@ def is_input_error(code: int) -> bool:
 
 
 #: Adjoints selectable by ``solver.adjoint`` (docs/gradients.md, "Which adjoint"): reverse
-#: mode through the steps (the default), forward mode (``jax.jacfwd``), the continuous
-#: adjoint, and forward sensitivities behind ``jax.grad``.
+#: mode through the steps, forward mode (``jax.jacfwd``), the continuous adjoint, and
+#: forward sensitivities behind ``jax.grad`` (the default).
 ADJOINTS = {
     "checkpoint": diffrax.RecursiveCheckpointAdjoint,
     "forward": diffrax.ForwardMode,
@@ -137,8 +137,9 @@ class SolverConfig:
 
     ``rtol``/``atol`` are passed as data (a new tolerance does not recompile); the
     solver, step budget and adjoint are structure. ``adjoint`` is a diffrax adjoint,
-    `mole_jax.InterpolatedAdjoint` or `mole_jax.SensitivityAdjoint` (docs/gradients.md,
-    "Which adjoint").
+    `mole_jax.InterpolatedAdjoint` or `mole_jax.SensitivityAdjoint` (the default: the
+    cheapest ``jax.grad`` measured, with an error that follows the tolerance;
+    docs/gradients.md, "Which adjoint").
 
     The default solver is `Rodas4P2`, a stiffly accurate, L-stable Rosenbrock method of
     order 4 with the model's block-structured linear solve (`SecondOrderBlocks`): the
@@ -156,7 +157,7 @@ class SolverConfig:
     atol: float = 1e-9
     max_steps: int = DEFAULT_MAX_STEPS
     adjoint: diffrax.AbstractAdjoint | InterpolatedAdjoint | SensitivityAdjoint = dataclasses.field(
-        default_factory=diffrax.RecursiveCheckpointAdjoint
+        default_factory=SensitivityAdjoint
     )
 
     def __post_init__(self):

@@ -178,7 +178,10 @@ def test_failed_forward_solve_gives_nan_gradient():
 def test_solver_adjoint_key():
     raw = {"solver": {"adjoint": "interpolated"}}
     assert isinstance(mj.load_run(raw).solver.adjoint, mj.InterpolatedAdjoint)
-    assert isinstance(mj.load_run(None).solver.adjoint, diffrax.RecursiveCheckpointAdjoint)
+    assert isinstance(mj.load_run(None).solver.adjoint, mj.SensitivityAdjoint)
+    assert isinstance(mj.SolverConfig().adjoint, mj.SensitivityAdjoint)
+    checkpoint = mj.load_run({"solver": {"adjoint": "checkpoint"}}).solver.adjoint
+    assert isinstance(checkpoint, diffrax.RecursiveCheckpointAdjoint)
     assert isinstance(
         mj.load_run({"solver": {"adjoint": "forward"}}).solver.adjoint, diffrax.ForwardMode
     )

@@ -65,6 +65,9 @@ FORWARD_STEPS = 16384
 #: The reverse-mode programs' step budget (it sizes their checkpoints).
 REVERSE_STEPS = 8192
 RTOL, REFERENCE_RTOL = 1e-8, 1e-10
+#: The reverse mode of this module: through the steps (the default adjoint, forward
+#: sensitivities, has its own module, test_sensitivity.py).
+CHECKPOINT = diffrax.RecursiveCheckpointAdjoint()
 
 
 def _tracking_model(actuation, soil, memory="incremental"):
@@ -134,7 +137,7 @@ class TestLayeredRodas4P2:
     base = _tracking_model(
         "lateral", {"model": "layered", "interfaces": [0.6], "k1": [10.0, 20.0], "k2_over_k1": 0.5}
     )
-    loss = staticmethod(_tracking_loss(base, mj.Rodas4P2(), REVERSE_STEPS))
+    loss = staticmethod(_tracking_loss(base, mj.Rodas4P2(), REVERSE_STEPS, adjoint=CHECKPOINT))
     forward_loss = staticmethod(
         _tracking_loss(base, mj.Rodas4P2(), REVERSE_STEPS, adjoint=diffrax.ForwardMode())
     )
@@ -202,7 +205,7 @@ class TestTotalMemoryRodas4P:
     """PD independent, total memory: the gradient of a batch's mean loss."""
 
     base = _tracking_model("independent", {"model": "constant", "k1": 10.0, "k2": 5.0}, "total")
-    loss = staticmethod(_tracking_loss(base, mj.Rodas4P(), REVERSE_STEPS))
+    loss = staticmethod(_tracking_loss(base, mj.Rodas4P(), REVERSE_STEPS, adjoint=CHECKPOINT))
     solve = staticmethod(_tracking_loss(base, mj.Rodas4P(), FORWARD_STEPS))
 
     def test_grad_of_mean_over_vmap(self):
@@ -255,7 +258,7 @@ class TestOpenLoopTsit5:
         return out
 
     def test_jacrev_and_vmap_jacfwd(self):
-        reverse = self._outputs(self.base, _solver(diffrax.Tsit5()))
+        reverse = self._outputs(self.base, _solver(diffrax.Tsit5(), adjoint=CHECKPOINT))
         forward = self._outputs(self.base, _solver(diffrax.Tsit5(), adjoint=diffrax.ForwardMode()))
         jac_rev = jax.jit(jax.jacrev(reverse))(self.points[0])
         jac_fwd = jax.jit(jax.vmap(jax.jacfwd(forward)))(self.points)

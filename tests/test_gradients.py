@@ -22,8 +22,9 @@ RAW = {
         "speed": 0.01,
     },  # fmt: skip
 }
-# rtol 1e-8: at rtol <= 1e-9 Rodas4P2's discretised gradient loses accuracy in the arc
-# (docs/gradients.md, "Accuracy"); at 1e-8 it agrees with finite differences to 3e-7.
+# The default adjoint (forward sensitivities, whose error follows the tolerance). rtol
+# 1e-8: at rtol <= 1e-9 Rodas4P2's discretised gradient (the checkpointed adjoint's) loses
+# accuracy in the arc (docs/gradients.md, "Accuracy").
 SOLVER = mj.SolverConfig(rtol=1e-8, atol=1e-10, max_steps=20_000)
 
 

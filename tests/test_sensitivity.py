@@ -35,9 +35,9 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def tracking():
     """The tracking loss's ``vmap(value_and_grad)`` with Rodas4P2's stages in a loop (the
-    sensitivities' stages follow it), the plain solve's values, and the finite
-    differences (one plain program: ``rtol`` is data, the step budget does not change the
-    steps)."""
+    smaller program; the open-loop tests take them unrolled), the plain solve's values,
+    and the finite differences (one plain program: ``rtol`` is data, the step budget
+    does not change the steps)."""
     base = _tracking_base()
     loss = _tracking_loss(base, mj.SensitivityAdjoint(), solver=mj.Rodas4P2(stage_loop=True))
     values, grads = jax.jit(jax.vmap(jax.value_and_grad(loss)))(POINTS, RTOLS)
@@ -92,7 +92,7 @@ def open_loop():
     "solver", [None, diffrax.Tsit5(), diffrax.Kvaerno5()], ids=["rodas4p2", "tsit5", "kvaerno5"]
 )
 def test_open_loop_vmap_grad_matches_finite_differences(open_loop, solver):
-    """The default Rodas4P2 (stages unrolled), an explicit solver and an ESDIRK (the
+    """The default Rodas4P2 (its stages unrolled), an explicit solver and an ESDIRK (the
     sensitivities by Rodas4P2's tableau along their dense output, with the Newton
     iterations' tolerances from the step controller), over members of other durations:
     within 1e-6 (measured 4e-9 .. 1.1e-7)."""

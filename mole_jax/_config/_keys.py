@@ -376,10 +376,10 @@ KEYS: tuple[Key, ...] = (
         "PD system)", kind="choice", default=_solver_name(type(_default(SolverConfig, "solver"))),
         choices=tuple(SOLVERS),
         structural=True, not_sweepable="it changes the compiled solver; run one sweep per method"),
-    Key("solver.adjoint", "", "how jax.grad differentiates a run: checkpoint (reverse mode "
-        "through the steps), forward (diffrax.ForwardMode, for jax.jacfwd), sensitivity "
-        "(forward sensitivities behind jax.grad, cheapest for a few parameters), interpolated "
-        "(the continuous adjoint; docs/gradients.md)", kind="choice", default="checkpoint",
+    Key("solver.adjoint", "", "how jax.grad differentiates a run: sensitivity (forward "
+        "sensitivities behind jax.grad, the cheapest measured), checkpoint (reverse mode "
+        "through the steps), forward (diffrax.ForwardMode, for jax.jacfwd), interpolated "
+        "(the continuous adjoint; docs/gradients.md)", kind="choice", default="sensitivity",
         choices=tuple(ADJOINTS), structural=True,
         not_sweepable="it changes the compiled gradient; sweeps do not differentiate"),
     Key("solver.rtol", "1", "relative tolerance of the adaptive step",
