@@ -89,11 +89,14 @@ def open_loop():
 
 
 @pytest.mark.parametrize(
-    "solver", [None, diffrax.Tsit5(), diffrax.Kvaerno5()], ids=["rodas4p2", "tsit5", "kvaerno5"]
+    "solver",
+    [None, mj.Ros3(), diffrax.Tsit5(), diffrax.Kvaerno5()],
+    ids=["rodas4p2", "ros3", "tsit5", "kvaerno5"],
 )
 def test_open_loop_vmap_grad_matches_finite_differences(open_loop, solver):
-    """The default Rodas4P2 (its stages unrolled), an explicit solver and an ESDIRK (the
-    sensitivities by Rodas4P2's tableau along their dense output, with the Newton
+    """The default Rodas4P2 (its stages unrolled), Ros3 (a Hermite dense output: the
+    sensitivities' end slope is one more linearisation), an explicit solver and an ESDIRK
+    (the sensitivities by Rodas4P2's tableau along their dense output, with the Newton
     iterations' tolerances from the step controller), over members of other durations:
     within 1e-6 (measured 4e-9 .. 1.1e-7)."""
     base, fd, _, grads = open_loop
